@@ -1,0 +1,5 @@
+import sys
+
+from undeepvo.cli import main
+
+sys.exit(main())

@@ -1,0 +1,56 @@
+"""The ``undeepvo`` command line: a thin layer over the library.
+
+Each subcommand lives in ``undeepvo/commands/<name>.py`` and exposes ``add_parser(subparsers)``,
+which registers its arguments and sets ``func``. Heavy imports happen inside ``func`` so that
+``undeepvo --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from undeepvo import __version__
+from undeepvo.errors import UndeepvoError
+
+COMMANDS = ["synth", "train", "infer", "eval", "demo", "bench", "export"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="undeepvo",
+        description="UnDeepVO: monocular VO with absolute scale and metric depth from unlabeled stereo.",
+    )
+    parser.add_argument("--version", action="version", version=f"undeepvo {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMANDS:
+        try:
+            module = importlib.import_module(f"undeepvo.commands.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"undeepvo.commands.{name}":
+                continue  # command not built yet
+            raise
+        module.add_parser(sub)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        result = args.func(args)
+    except UndeepvoError as exc:
+        print(f"undeepvo {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"undeepvo {args.command}: interrupted", file=sys.stderr)
+        return 130
+    return int(result or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Subcommands of the ``undeepvo`` CLI, one module each (see :mod:`undeepvo.cli`)."""

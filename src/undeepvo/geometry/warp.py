@@ -1,0 +1,197 @@
+"""Back-projection, projection and differentiable image warping.
+
+All functions are pure and batched. They always compute in float32 (or float64 when given
+float64, for gradcheck), also inside an autocast region: sub-pixel coordinates in fp16/bf16 are
+too coarse for photometric losses (bf16 has 8 bits of mantissa, i.e. ~1.6 px at u = 400).
+
+Sampling uses ``grid_sample(align_corners=False)`` with the pixel-centre convention of
+:mod:`undeepvo.geometry.camera`: pixel ``u`` has normalised coordinate ``(2u + 1) / W - 1``.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import torch
+import torch.nn.functional as F
+
+
+def full_precision(fn):
+    """Run ``fn`` with autocast disabled and floating tensor arguments promoted to float32."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        def up(x):
+            if isinstance(x, torch.Tensor) and x.is_floating_point() and x.dtype not in (torch.float32, torch.float64):
+                return x.float()
+            return x
+
+        args = tuple(up(a) for a in args)
+        kwargs = {k: up(v) for k, v in kwargs.items()}
+        device_type = next((a.device.type for a in args if isinstance(a, torch.Tensor)), "cpu")
+        with torch.autocast(device_type=device_type, enabled=False):
+            return fn(*args, **kwargs)
+
+    return wrapper
+
+
+def _check(x: torch.Tensor, name: str, shape: str, ndim: int, dim1: int | None = None) -> None:
+    if x.ndim != ndim or (dim1 is not None and x.shape[1] != dim1):
+        raise ValueError(f"{name} must be {shape}, got {tuple(x.shape)}")
+
+
+def pixel_grid(height: int, width: int, dtype=torch.float32, device=None) -> torch.Tensor:
+    """Homogeneous pixel coordinates ``(3, H, W)``: rows ``u``, ``v`` and ones."""
+    v, u = torch.meshgrid(
+        torch.arange(height, dtype=dtype, device=device),
+        torch.arange(width, dtype=dtype, device=device),
+        indexing="ij",
+    )
+    return torch.stack([u, v, torch.ones_like(u)], 0)
+
+
+@full_precision
+def backproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """Lift every pixel to a 3D point in its camera's frame.
+
+    Args:
+        depth: ``(B, 1, H, W)`` z-depth in metres.
+        K: ``(B, 3, 3)`` intrinsics.
+
+    Returns:
+        ``(B, 3, H, W)`` points ``depth * K^-1 [u, v, 1]^T``.
+    """
+    _check(depth, "depth", "(B, 1, H, W)", 4, 1)
+    _check(K, "K", "(B, 3, 3)", 3)
+    B, _, H, W = depth.shape
+    grid = pixel_grid(H, W, depth.dtype, depth.device).view(1, 3, H * W)
+    rays = torch.linalg.inv(K) @ grid  # (B, 3, HW)
+    return rays.view(B, 3, H, W) * depth
+
+
+@full_precision
+def transform_points(T: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """Apply rigid transforms ``T_a_b`` to points in frame ``b``.
+
+    Args:
+        T: ``(B, 4, 4)``.
+        points: ``(B, 3, H, W)``.
+
+    Returns:
+        ``(B, 3, H, W)`` points in frame ``a``.
+    """
+    _check(T, "T", "(B, 4, 4)", 3)
+    _check(points, "points", "(B, 3, H, W)", 4, 3)
+    B, _, H, W = points.shape
+    p = points.reshape(B, 3, H * W)
+    out = T[:, :3, :3] @ p + T[:, :3, 3:]
+    return out.view(B, 3, H, W)
+
+
+@full_precision
+def project(points: torch.Tensor, K: torch.Tensor, eps: float = 1e-3) -> tuple[torch.Tensor, torch.Tensor]:
+    """Project 3D points to pixels.
+
+    Args:
+        points: ``(B, 3, H, W)`` in the camera frame.
+        K: ``(B, 3, 3)``.
+        eps: smallest z treated as in front of the camera (metres).
+
+    Returns:
+        ``(pix, in_front)``: pixel coordinates ``(B, 2, H, W)`` as ``(u, v)`` and a ``(B, 1, H, W)``
+        bool mask of points with ``z > eps``.
+    """
+    _check(points, "points", "(B, 3, H, W)", 4, 3)
+    _check(K, "K", "(B, 3, 3)", 3)
+    B, _, H, W = points.shape
+    cam = (K @ points.reshape(B, 3, H * W)).view(B, 3, H, W)
+    z = cam[:, 2:3]
+    in_front = z > eps
+    pix = cam[:, :2] / z.clamp(min=eps)
+    return pix, in_front
+
+
+@full_precision
+def sample_image(image: torch.Tensor, pix: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Bilinearly sample ``image`` at sub-pixel positions.
+
+    Args:
+        image: ``(B, C, H_s, W_s)`` source image.
+        pix: ``(B, 2, H, W)`` positions ``(u, v)`` in source pixels.
+
+    Returns:
+        ``(sampled, inside)``: ``(B, C, H, W)`` values (zeros outside) and a ``(B, 1, H, W)`` bool
+        mask of positions that fall inside the source image.
+    """
+    _check(image, "image", "(B, C, H, W)", 4)
+    _check(pix, "pix", "(B, 2, H, W)", 4, 2)
+    Hs, Ws = image.shape[-2:]
+    gx = (2.0 * pix[:, 0] + 1.0) / Ws - 1.0
+    gy = (2.0 * pix[:, 1] + 1.0) / Hs - 1.0
+    grid = torch.stack([gx, gy], -1)
+    sampled = F.grid_sample(image, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    inside = (gx.abs() <= 1.0) & (gy.abs() <= 1.0)
+    return sampled, inside.unsqueeze(1)
+
+
+def warp_with_pose(
+    source: torch.Tensor, depth_target: torch.Tensor, T_source_target: torch.Tensor, K: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Synthesise the target view from the source view (inverse warping).
+
+    Each target pixel is lifted with its depth, moved into the source frame and projected there.
+
+    Args:
+        source: ``(B, C, H, W)`` source image.
+        depth_target: ``(B, 1, H, W)`` depth of the target view.
+        T_source_target: ``(B, 4, 4)`` maps target-frame points into the source frame.
+        K: ``(B, 3, 3)`` intrinsics shared by both views.
+
+    Returns:
+        ``(warped, valid)``: ``(B, C, H, W)`` image and ``(B, 1, H, W)`` bool mask of pixels that land
+        inside the source image in front of its camera.
+    """
+    points_source = transform_points(T_source_target, backproject(depth_target, K))
+    pix, in_front = project(points_source, K)
+    warped, inside = sample_image(source, pix)
+    return warped, inside & in_front
+
+
+@full_precision
+def depth_to_disparity(depth: torch.Tensor, fx: torch.Tensor, baseline: torch.Tensor) -> torch.Tensor:
+    """Disparity in pixels, ``D_p = B * f / D``.
+
+    Args:
+        depth: ``(B, 1, H, W)`` metres.
+        fx: ``(B,)`` focal length in pixels at this image size.
+        baseline: ``(B,)`` stereo baseline in metres.
+
+    Returns:
+        ``(B, 1, H, W)`` disparity in pixels.
+    """
+    _check(depth, "depth", "(B, 1, H, W)", 4, 1)
+    return (baseline * fx).view(-1, 1, 1, 1) / depth.clamp(min=1e-6)
+
+
+@full_precision
+def warp_stereo(source: torch.Tensor, disparity: torch.Tensor, target_is_left: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """Synthesise one view of a rectified stereo pair from the other by a horizontal shift.
+
+    A point at column ``u`` in the left image appears at ``u - d`` in the right image.
+
+    Args:
+        source: ``(B, C, H, W)`` the other view (right image when ``target_is_left``).
+        disparity: ``(B, 1, H, W)`` disparity of the *target* view, in pixels.
+        target_is_left: whether the target is the left view.
+
+    Returns:
+        ``(warped, valid)``: ``(B, C, H, W)`` and a ``(B, 1, H, W)`` bool mask of pixels sampled
+        from inside the source image.
+    """
+    _check(source, "source", "(B, C, H, W)", 4)
+    _check(disparity, "disparity", "(B, 1, H, W)", 4, 1)
+    B, _, H, W = disparity.shape
+    grid = pixel_grid(H, W, disparity.dtype, disparity.device)[:2].unsqueeze(0)
+    shift = -disparity if target_is_left else disparity
+    pix = torch.cat([grid[:, :1] + shift, grid[:, 1:2].expand(B, 1, H, W)], 1)
+    return sample_image(source, pix)
