@@ -1,1 +1,1 @@
-"""inference"""
+"""Inference: monocular depth and odometry from trained checkpoints."""

@@ -1,0 +1,108 @@
+"""``undeepvo eval odom`` and ``undeepvo eval depth``: KITTI-standard scores of saved results.
+
+Odometry: ``--gt`` and ``--est`` are two pose files or two folders of ``NN.txt``. The table
+headlines the ATE after ``--align`` (default ``se3``: UnDeepVO claims absolute scale, so the
+headline must not hide a scale error; the JSON always holds all three alignments). The relative
+error (t_rel, r_rel) never uses an alignment: it is the devkit's, on segment-relative motions.
+"""
+
+from __future__ import annotations
+
+ODOM_ALIGN_DEFAULT = "se3"
+
+
+def add_parser(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "eval", help="score trajectories (KITTI devkit) or depth maps",
+        description="Score saved results with the KITTI conventions.",
+    )
+    targets = parser.add_subparsers(dest="eval_target", metavar="TARGET")
+
+    def show_help(args) -> int:
+        parser.print_help()
+        return 2
+
+    parser.set_defaults(func=show_help)
+
+    odom = targets.add_parser(
+        "odom", help="trajectories: KITTI relative error, ATE, RPE, snippet ATE",
+        description="KITTI odometry evaluation, exact to the official devkit's relative error.",
+    )
+    odom.add_argument("--gt", required=True, help="GT pose file, or folder of NN.txt (or a KITTI root with poses/)")
+    odom.add_argument("--est", required=True,
+                      help="estimated pose file, or folder of NN.txt (12 numbers a line, or 13: frame index + 12)")
+    odom.add_argument("--align", choices=("none", "se3", "sim3"), default=ODOM_ALIGN_DEFAULT,
+                      help=f"ATE alignment shown in the table and plots (default {ODOM_ALIGN_DEFAULT}; JSON has all three)")
+    odom.add_argument("--precision", choices=("float32", "float64"), default="float32",
+                      help="arithmetic of the relative error: float32 mirrors the devkit (default), float64 is exact")
+    odom.add_argument("--json", metavar="FILE", help="write all results as JSON")
+    odom.add_argument("--plots", metavar="DIR", help="write top-view trajectory and per-length error plots (PNG)")
+    odom.set_defaults(func=run_odometry)
+
+    depth = targets.add_parser(
+        "depth", help="depth maps: Abs Rel, Sq Rel, RMSE, RMSE log, delta thresholds",
+        description="Depth evaluation with monodepth's conventions (GT in (1e-3, 80] m, predictions clipped).",
+    )
+    depth.add_argument("--gt", required=True, help="folder of 16-bit KITTI depth PNGs (or .npy), or an .npz")
+    depth.add_argument("--pred", required=True, help="folder of .npy depth maps in metres (or PNGs), or an .npz")
+    depth.add_argument("--median-scaling", action="store_true",
+                       help="scale each prediction by median(gt)/median(pred) (off: depth is metric)")
+    depth.add_argument("--crop", choices=("garg", "eigen"), default=None, help="evaluate inside this crop only")
+    depth.add_argument("--min-depth", type=float, default=1e-3, help="valid GT is > this (m); predictions clipped")
+    depth.add_argument("--max-depth", type=float, default=80.0, help="valid GT is <= this (m); predictions clipped")
+    depth.add_argument("--resize-pred", action="store_true",
+                       help="resize predictions bilinearly to GT size (otherwise a size mismatch is an error)")
+    depth.add_argument("--json", metavar="FILE", help="write the results as JSON")
+    depth.set_defaults(func=run_depth)
+
+
+def run_odometry(args) -> int:
+    from undeepvo.evaluation.odometry import evaluate_odometry, load_odometry_inputs
+    from undeepvo.evaluation.report import (
+        format_odometry_extras,
+        format_odometry_table,
+        format_per_length_table,
+        write_json,
+    )
+
+    gt, est, inputs = load_odometry_inputs(args.gt, args.est)
+    for name, info in inputs.items():
+        if info["format"] == "indexed":
+            print(f"{name}: {info['est_file']} is indexed; matched {info['frames']} of {info['gt_frames']} GT frames by index")
+    result = evaluate_odometry(gt, est, precision=args.precision)
+    result["inputs"] = inputs
+    result["headline_align"] = args.align
+    print(format_odometry_table(result, args.align))
+    print()
+    print(format_per_length_table(result["pooled"]))
+    print()
+    print(format_odometry_extras(result))
+    if args.json:
+        write_json(args.json, result)
+        print(f"wrote {args.json}")
+    if args.plots:
+        from undeepvo.evaluation.plots import save_odometry_plots
+
+        written = save_odometry_plots(gt, est, result, args.plots, align=args.align)
+        print(f"wrote {len(written)} plots to {args.plots}")
+    return 0
+
+
+def run_depth(args) -> int:
+    from undeepvo.errors import ConfigError
+    from undeepvo.evaluation.depth import evaluate_depth_files
+    from undeepvo.evaluation.report import format_depth_table, write_json
+
+    if not 0 < args.min_depth < args.max_depth:
+        raise ConfigError(f"need 0 < --min-depth < --max-depth, got {args.min_depth} and {args.max_depth}")
+    result = evaluate_depth_files(
+        args.gt, args.pred, resize_pred=args.resize_pred, min_depth=args.min_depth,
+        max_depth=args.max_depth, crop=args.crop, median_scaling=args.median_scaling,
+    )
+    print(format_depth_table(result))
+    if result["unused_predictions"]:
+        print(f"note: {result['unused_predictions']} predictions have no GT frame and were ignored")
+    if args.json:
+        write_json(args.json, result)
+        print(f"wrote {args.json}")
+    return 0

@@ -1,0 +1,327 @@
+"""The training dataset: consecutive stereo pairs ``(k, k+1)`` from KITTI-layout sequences.
+
+A sample is the paper's sequence of length 2: left and right images at frames ``k`` and ``k+1`` of one
+sequence, resized to the network size, with the left camera's intrinsics at that size and the stereo
+baseline. With ``augment=True`` the paper's augmentation is applied (see :mod:`undeepvo.data.augment`):
+photometric jitter on a share of samples, repeats of turning pairs, and random time reversal.
+
+Determinism (exact resume): all randomness of sample ``i`` comes from
+``np.random.default_rng([seed, epoch, i])``; the epoch is set with :meth:`StereoPairDataset.set_epoch`.
+No global RNG is used, so the same ``(seed, epoch, i)`` gives the same sample in any worker process.
+DataLoader workers get a copy of the dataset when an epoch's iterator is created, so call ``set_epoch``
+before iterating and do not use ``persistent_workers=True`` (persistent workers keep the old epoch).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch.utils.data import Dataset
+
+from undeepvo.data.augment import photometric_augment, sample_photometric_params, turn_shift, turning_repeats
+from undeepvo.data.kitti import KittiSequence
+from undeepvo.errors import DataError
+from undeepvo.geometry.camera import Camera
+
+MAX_YAW_SEARCH_DEG = 8.0  # KITTI GT peaks at 4.8 deg/frame (seqs 00-10); the image estimate reads ~30 % high
+TURN_ANALYSIS_WIDTH = 208  # the turning criterion runs on images block-averaged to about this width
+
+
+def resize_image(image: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Resize an 8-bit image with antialiased bilinear filtering (area-like when shrinking).
+
+    Args:
+        image: ``(H, W)`` or ``(H, W, C)`` uint8.
+        width, height: output size in pixels.
+
+    Returns:
+        ``(height, width, C)`` uint8 (``C = 1`` for a 2-D input). Quantising back to uint8 keeps the
+        in-memory cache small and makes cached and uncached samples bit-identical.
+    """
+    array = np.asarray(image)
+    if array.ndim == 2:
+        array = array[:, :, None]
+    if array.ndim != 3 or array.dtype != np.uint8:
+        raise ValueError(f"image must be (H, W) or (H, W, C) uint8, got {array.shape} {array.dtype}")
+    if array.shape[:2] == (height, width):
+        return np.array(array)  # a writable copy: PIL-backed arrays are read-only
+    tensor = torch.tensor(array).permute(2, 0, 1)[None].float()
+    resized = F.interpolate(tensor, size=(height, width), mode="bilinear", antialias=True, align_corners=False)
+    return resized[0].permute(1, 2, 0).round().clamp(0, 255).to(torch.uint8).numpy()
+
+
+def resize_depth(depth: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Nearest-neighbour resize of a ``(H, W)`` float32 depth map (0 = no value) to ``(height, width)``.
+
+    Nearest (pixel-centre aligned, ``nearest-exact``) never blends valid depths with the zeros of
+    missing ones, which interpolation would turn into false depths.
+    """
+    tensor = torch.from_numpy(np.ascontiguousarray(depth, dtype=np.float32))[None, None]
+    return F.interpolate(tensor, size=(height, width), mode="nearest-exact")[0, 0].numpy()
+
+
+def _to_float_rgb(image: np.ndarray) -> torch.Tensor:
+    """``(H, W, C)`` uint8 (C = 1 or 3) -> ``(3, H, W)`` float32 in ``[0, 1]``."""
+    tensor = torch.from_numpy(image).permute(2, 0, 1).float().div_(255.0)
+    return tensor.expand(3, -1, -1) if tensor.shape[0] == 1 else tensor
+
+
+def _check_probability(name: str, value: float) -> float:
+    if not 0.0 <= float(value) <= 1.0:
+        raise ValueError(f"{name} must be in [0, 1], got {value}")
+    return float(value)
+
+
+class StereoPairDataset(Dataset):
+    """Consecutive stereo pairs ``(k, k+1)`` of KITTI-layout sequences, for training and validation.
+
+    Args:
+        root: dataset root (holds ``sequences/`` and optionally ``poses/``).
+        sequences: sequence names, e.g. ``["00", "01"]``.
+        size: network input size ``(width, height)``.
+        augment: apply the paper's augmentation (training only).
+        photometric_prob: share of samples that get photometric jitter (with ``augment``).
+        rotation_aug: repeat turning pairs so they make up about ``turn_fraction`` (with ``augment``).
+        turn_fraction: wanted share of turning samples per epoch, in ``[0, 1)``.
+        reverse_prob: probability of swapping ``k`` and ``k+1`` (with ``augment``).
+        include_gt: add GT pose and depth (validation and reporting only; training never reads them).
+        cache: keep the resized uint8 images in memory (loaded at construction, so DataLoader workers
+            share them copy-on-write). Costs ``2 * frames * W * H * C`` bytes; use False for full KITTI.
+        seed: base seed (>= 0) of all sample randomness.
+        cameras: ``(left, right)`` camera indices, ``(2, 3)`` colour or ``(0, 1)`` grey.
+        turn_threshold_deg: a pair is turning when its image-estimated yaw ``atan(|shift| / fx)`` is at
+            least this (1 deg: about 18 % of KITTI 00-10 GT pairs).
+        max_turn_repeat: at most this many copies of one turning pair per epoch.
+
+    A sample (``__getitem__``) is a dict of tensors (default collate works):
+        ``left_k``, ``left_k1``, ``right_k``, ``right_k1``: ``(3, H, W)`` float32 in ``[0, 1]``;
+        ``K``: ``(3, 3)`` float32 left intrinsics at the network size; ``baseline``: ``()`` float32 metres;
+        ``index``: ``()`` int64 sample index; ``reversed``: ``()`` bool;
+        ``sequence``: ``()`` int64 index into :attr:`sequences`; ``frame_k``, ``frame_k1``: ``()`` int64
+        frame numbers of the ``_k`` and ``_k1`` images (swapped when reversed);
+        with ``include_gt``: ``gt_T_k_k1`` ``(4, 4)`` float32 (left camera, identity without poses),
+        ``has_gt_pose`` ``()`` bool, ``gt_depth_k`` ``(1, H, W)`` float32 (zeros without ``depth_N``),
+        ``has_gt_depth`` ``()`` bool.
+    """
+
+    def __init__(
+        self,
+        root,
+        sequences: list[str],
+        size=(416, 128),
+        *,
+        augment: bool = False,
+        photometric_prob: float = 0.2,
+        rotation_aug: bool = True,
+        turn_fraction: float = 0.4,
+        reverse_prob: float = 0.5,
+        include_gt: bool = False,
+        cache: bool = True,
+        seed: int = 0,
+        cameras=(2, 3),
+        turn_threshold_deg: float = 1.0,
+        max_turn_repeat: int = 10,
+    ):
+        self.root = Path(root)
+        if isinstance(sequences, (str, bytes)):
+            raise ValueError(f"sequences must be a list of sequence names, e.g. [{sequences!r}], not a string")
+        names = [str(s) for s in sequences]
+        if not names:
+            available = sorted(p.name for p in (self.root / "sequences").glob("*") if p.is_dir())
+            raise DataError(
+                f"{self.root}: argument 'sequences' is empty; name at least one of "
+                f"{', '.join(available) if available else '(none found under sequences/)'}"
+            )
+        if len(size) != 2 or any(int(v) != v or v <= 0 for v in size):
+            raise ValueError(f"size must be (width, height) in positive pixels, got {size!r}")
+        self.width, self.height = int(size[0]), int(size[1])
+        self.augment = bool(augment)
+        self.photometric_prob = _check_probability("photometric_prob", photometric_prob)
+        self.reverse_prob = _check_probability("reverse_prob", reverse_prob)
+        if not 0.0 <= turn_fraction < 1.0:
+            raise ValueError(f"turn_fraction must be in [0, 1), got {turn_fraction}")
+        self.rotation_aug = bool(rotation_aug)
+        self.turn_fraction = float(turn_fraction)
+        self.turn_threshold_deg = float(turn_threshold_deg)
+        self.max_turn_repeat = int(max_turn_repeat)
+        if int(seed) != seed or seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+        self.seed = int(seed)
+        self.epoch = 0
+        self.include_gt = bool(include_gt)
+        self.cache = bool(cache)
+
+        self.sequences: list[KittiSequence] = [KittiSequence(self.root, n, cameras=cameras) for n in names]
+        for seq in self.sequences:
+            if len(seq) < 2:
+                raise DataError(
+                    f"{seq.path / f'image_{seq.left_cam}'}: {len(seq)} frame(s); a training pair needs at least 2"
+                )
+        #: Per-sequence left camera at the network size (KITTI sequences differ: 00-02, 03, 04-10).
+        self.cameras: list[Camera] = [seq.camera.resized(self.width, self.height) for seq in self.sequences]
+        self._K = [torch.as_tensor(cam.K, dtype=torch.float32) for cam in self.cameras]
+        self._baseline = [torch.tensor(seq.baseline, dtype=torch.float32) for seq in self.sequences]
+        self._poses_left = [seq.poses_left() if include_gt else None for seq in self.sequences]
+
+        # Every unique pair (sequence s, frame k) -> (k, k+1); samples index into these.
+        self.pair_sequence = np.concatenate([np.full(len(q) - 1, s) for s, q in enumerate(self.sequences)])
+        self.pair_frame = np.concatenate([np.arange(len(q) - 1) for q in self.sequences])
+
+        self._left: list[np.ndarray] | None = None
+        self._right: list[np.ndarray] | None = None
+        self._depth: list[np.ndarray | None] | None = None
+        if self.cache:
+            self._left, self._right, self._depth = self._load_all()
+        self._turn_shifts: np.ndarray | None = None
+        self._sample_pairs = np.arange(len(self.pair_frame))
+        if self.augment and self.rotation_aug:
+            repeats = turning_repeats(self.is_turning, self.turn_fraction, self.max_turn_repeat)
+            self._sample_pairs = np.repeat(self._sample_pairs, repeats)
+
+    # -- public helpers ----------------------------------------------------------------------------------
+
+    def __len__(self) -> int:
+        return len(self._sample_pairs)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Select the epoch whose random draws ``__getitem__`` uses (call with the sampler's set_epoch)."""
+        if int(epoch) != epoch or epoch < 0:
+            raise ValueError(f"epoch must be a non-negative integer, got {epoch!r}")
+        self.epoch = int(epoch)
+
+    @property
+    def camera(self) -> Camera:
+        """The left camera at the network size, when all sequences share it (else use ``sample["K"]``)."""
+        first = self.cameras[0]
+        for seq, cam in zip(self.sequences, self.cameras):
+            if not np.allclose(cam.K, first.K, rtol=1e-6, atol=1e-6):
+                raise ValueError(
+                    f"sequences {self.sequences[0].name} and {seq.name} have different intrinsics; "
+                    "use the per-sample K or dataset.cameras"
+                )
+        return first
+
+    @property
+    def turn_shifts(self) -> np.ndarray:
+        """``(P,)`` float64 signed horizontal shift (network pixels) of the upper image half per unique pair.
+
+        Positive: content moves right from ``k`` to ``k+1`` (a left turn); ``shift ~= -fx * tan(yaw)``.
+        """
+        if self._turn_shifts is None:
+            self._turn_shifts = self._measure_turn_shifts()
+        return self._turn_shifts
+
+    @property
+    def turn_scores(self) -> np.ndarray:
+        """``(P,)`` float64 image-estimated yaw magnitude per unique pair, degrees: ``atan(|shift| / fx)``."""
+        fx = np.array([self.cameras[s].fx for s in self.pair_sequence])
+        return np.degrees(np.arctan(np.abs(self.turn_shifts) / fx))
+
+    @property
+    def is_turning(self) -> np.ndarray:
+        """``(P,)`` bool: the pair's estimated yaw is at least ``turn_threshold_deg``."""
+        return self.turn_scores >= self.turn_threshold_deg
+
+    @property
+    def sample_pairs(self) -> np.ndarray:
+        """``(len(self),)`` int64: the unique pair each sample index reads (turning pairs repeated)."""
+        return self._sample_pairs
+
+    # -- samples -----------------------------------------------------------------------------------------
+
+    def __getitem__(self, index: int) -> dict:
+        index = int(index)
+        if index < 0:
+            index += len(self)
+        if not 0 <= index < len(self):
+            raise IndexError(f"sample index {index} out of range for {len(self)} samples")
+        pair = int(self._sample_pairs[index])
+        s, k = int(self.pair_sequence[pair]), int(self.pair_frame[pair])
+
+        # The draws happen in a fixed order whatever the flags, so toggling one does not reshuffle the rest.
+        rng = np.random.default_rng([self.seed, self.epoch, index])
+        reverse = self.augment and rng.random() < self.reverse_prob
+        jitter = self.augment and rng.random() < self.photometric_prob
+        params = sample_photometric_params(rng)
+
+        a, b = (k + 1, k) if reverse else (k, k + 1)
+        images = torch.stack(
+            [_to_float_rgb(self._image(s, a, "left")), _to_float_rgb(self._image(s, b, "left")),
+             _to_float_rgb(self._image(s, a, "right")), _to_float_rgb(self._image(s, b, "right"))]
+        )  # (4, 3, H, W)
+        if jitter:
+            images = photometric_augment(images, *params)
+        sample = {
+            "left_k": images[0], "left_k1": images[1], "right_k": images[2], "right_k1": images[3],
+            "K": self._K[s].clone(),
+            "baseline": self._baseline[s].clone(),
+            "index": torch.tensor(index, dtype=torch.int64),
+            "reversed": torch.tensor(reverse),
+            "sequence": torch.tensor(s, dtype=torch.int64),
+            "frame_k": torch.tensor(a, dtype=torch.int64),
+            "frame_k1": torch.tensor(b, dtype=torch.int64),
+        }
+        if self.include_gt:
+            sample.update(self._ground_truth(s, a, b))
+        return sample
+
+    def _ground_truth(self, s: int, a: int, b: int) -> dict:
+        poses = self._poses_left[s]
+        if poses is not None:
+            T_k_k1 = torch.as_tensor(np.linalg.inv(poses[a]) @ poses[b], dtype=torch.float32)
+        else:
+            T_k_k1 = torch.eye(4)
+        depth = self._depth_map(s, a)
+        return {
+            "gt_T_k_k1": T_k_k1,
+            "has_gt_pose": torch.tensor(poses is not None),
+            "gt_depth_k": torch.from_numpy(depth)[None] if depth is not None else torch.zeros(1, self.height, self.width),
+            "has_gt_depth": torch.tensor(depth is not None),
+        }
+
+    # -- image access --------------------------------------------------------------------------------------
+
+    def _image(self, s: int, frame: int, side: str) -> np.ndarray:
+        """``(H, W, C)`` uint8 at the network size, from the cache or from disk."""
+        if self.cache:
+            return (self._left if side == "left" else self._right)[s][frame]
+        seq = self.sequences[s]
+        raw = seq.read_left(frame) if side == "left" else seq.read_right(frame)
+        return resize_image(raw, self.width, self.height)
+
+    def _depth_map(self, s: int, frame: int) -> np.ndarray | None:
+        """``(H, W)`` float32 GT depth at the network size, or None when the sequence has none."""
+        if self.cache:
+            stored = self._depth[s]
+            return None if stored is None else stored[frame]
+        seq = self.sequences[s]
+        return resize_depth(seq.read_depth(frame), self.width, self.height) if seq.has_depth() else None
+
+    def _load_all(self):
+        """Decode and resize every image once: per sequence ``(N, H, W, C)`` uint8 (and depth if asked)."""
+        lefts, rights, depths = [], [], []
+        for seq in self.sequences:
+            lefts.append(np.stack([resize_image(seq.read_left(i), self.width, self.height) for i in range(len(seq))]))
+            rights.append(np.stack([resize_image(seq.read_right(i), self.width, self.height) for i in range(len(seq))]))
+            if self.include_gt and seq.has_depth():
+                depths.append(np.stack([resize_depth(seq.read_depth(i), self.width, self.height) for i in range(len(seq))]))
+            else:
+                depths.append(None)
+        return lefts, rights, depths
+
+    def _measure_turn_shifts(self) -> np.ndarray:
+        """Signed shift (network px) between the left images of every unique pair; see :func:`turn_shift`."""
+        shifts = np.zeros(len(self.pair_frame), dtype=np.float64)
+        pair = 0
+        for s, seq in enumerate(self.sequences):
+            max_shift = math.ceil(self.cameras[s].fx * math.tan(math.radians(MAX_YAW_SEARCH_DEG)))
+            previous = self._image(s, 0, "left")
+            for k in range(len(seq) - 1):
+                current = self._image(s, k + 1, "left")
+                shifts[pair] = turn_shift(previous, current, max_shift, TURN_ANALYSIS_WIDTH)
+                previous, pair = current, pair + 1
+        return shifts

@@ -1,0 +1,125 @@
+"""Text tables and JSON files for evaluation results (the dicts of odometry.py and depth.py)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+
+ALIGN_DESCRIPTIONS = {
+    "none": "no alignment (positions compared as given, both in frame-0 coordinates)",
+    "se3": "SE(3) alignment of positions (Umeyama, rotation + translation, no scale)",
+    "sim3": "Sim(3) alignment of positions (Umeyama, rotation + translation + scale)",
+}
+
+
+def _num(value, digits: int = 3, width: int = 8) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return f"{'n/a':>{width}}"
+    return f"{value:>{width}.{digits}f}"
+
+
+def format_odometry_table(result: dict, align: str = "se3") -> str:
+    """Per-sequence table in the layout of UnDeepVO's Table I (rows: sequences, then means).
+
+    Columns: t_rel (%), r_rel (deg/100m), ATE RMSE (m) after ``align``, (Sim(3) scale), segments.
+    The "pooled" row is the devkit's score (mean over all segments of all sequences); the
+    "mean of seqs" row (shown for several sequences) averages the per-sequence values, as
+    papers' "mean" rows usually do.
+    """
+    if align not in ALIGN_DESCRIPTIONS:
+        raise ValueError(f"align must be one of {sorted(ALIGN_DESCRIPTIONS)}, got {align!r}")
+    show_scale = align == "sim3"
+    header = f"{'seq':<13}{'t_rel (%)':>10}{'r_rel (deg/100m)':>18}{'ATE ' + align + ' (m)':>14}"
+    header += f"{'scale':>9}" if show_scale else ""
+    header += f"{'segments':>10}"
+    lines = [
+        f"KITTI odometry: relative error of the official devkit ({result['precision']}), "
+        f"segments {int(result['segment_lengths_m'][0])}-{int(result['segment_lengths_m'][-1])} m",
+        f"ATE alignment: {align} = {ALIGN_DESCRIPTIONS[align]}",
+        header,
+        "-" * len(header),
+    ]
+
+    def row(label, rates, ate_entry, segments):
+        text = f"{label:<13}{_num(rates.get('t_rel'), 3, 10)}{_num(rates.get('r_rel'), 3, 18)}"
+        text += _num(ate_entry.get("rmse"), 3, 14)
+        if show_scale:
+            text += _num(ate_entry.get("scale"), 4, 9)
+        return text + f"{segments:>10}"
+
+    for name, seq in result["sequences"].items():
+        lines.append(row(name, seq, seq["ate"][align], seq["segments"]))
+    lines.append("-" * len(header))
+    if len(result["sequences"]) > 1:
+        mean = result["sequence_mean"]
+        lines.append(row("mean of seqs", mean, {"rmse": mean["ate_rmse"][align]}, ""))
+    pooled = result["pooled"]
+    lines.append(row("pooled", pooled, pooled["ate"][align], pooled["segments"]))
+    return "\n".join(lines)
+
+
+def format_per_length_table(entry: dict, title: str = "pooled") -> str:
+    """Errors per segment length of one ``sequences[name]`` or ``pooled`` entry."""
+    lines = [f"per segment length ({title}):", f"{'length (m)':>10}{'t_rel (%)':>11}{'r_rel (deg/100m)':>18}{'segments':>10}"]
+    for row in entry["per_length"]:
+        lines.append(
+            f"{row['length_m']:>10.0f}{_num(row['t_rel'], 3, 11)}{_num(row['r_rel'], 3, 18)}{row['segments']:>10}"
+        )
+    return "\n".join(lines)
+
+
+def format_odometry_extras(result: dict) -> str:
+    """One line each for the pooled frame-to-frame RPE and the 5-frame snippet ATE."""
+    pooled = result["pooled"]
+    r, s = pooled["rpe"], pooled["snippet_ate"]
+    return "\n".join([
+        f"RPE frame to frame (no alignment): trans RMSE {_num(r['trans_rmse_m'], 4, 0)} m, "
+        f"rot RMSE {_num(r['rot_rmse_deg'], 4, 0)} deg over {r['pairs']} pairs",
+        f"{s['snippet_length']}-frame snippet ATE (SfMLearner convention, {s['scaling']}): "
+        f"{_num(s['mean'], 4, 0)} +- {_num(s['std'], 4, 0)} m over {s['snippets']} snippets",
+    ])
+
+
+def format_depth_table(result: dict) -> str:
+    """Depth metrics in the usual monodepth order, with the evaluation settings."""
+    names = ["abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"]
+    labels = ["abs_rel", "sq_rel", "rmse", "rmse_log", "d<1.25", "d<1.25^2", "d<1.25^3"]
+    scaling = result["scaling"]
+    if scaling["median_scaling"]:
+        scale_text = f"per-image median scaling (scale mean {scaling['scale_mean']:.4f}, std {scaling['scale_std']:.4f})"
+    else:
+        scale_text = "no scaling (absolute metric depth)"
+    lines = [
+        f"Depth: {result['num_images']} images, {result['valid_pixels']} valid pixels, "
+        f"GT in ({result['min_depth']:g}, {result['max_depth']:g}] m, crop {result['crop']}, {scale_text}; "
+        "metrics averaged over images",
+        "".join(f"{label:>10}" for label in labels),
+        "".join(_num(result["metrics"][n], 4, 10) for n in names),
+    ]
+    if result.get("skipped_images"):
+        lines.append(f"skipped (no valid GT pixel): {', '.join(result['skipped_images'])}")
+    return "\n".join(lines)
+
+
+def _json_safe(value):
+    """NaN / inf -> None (JSON has no NaN), tuples -> lists, numpy scalars -> Python numbers."""
+    if isinstance(value, dict):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if hasattr(value, "item") and not isinstance(value, (str, bytes)):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def write_json(path, result: dict) -> None:
+    """Write ``result`` as indented JSON (NaN as null), atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(_json_safe(result), indent=2, allow_nan=False) + "\n")
+    os.replace(tmp, path)

@@ -1,0 +1,121 @@
+"""Run the trained networks on images: the core shared by validation, ``infer``, ``bench`` and the demo.
+
+Focal-length normalisation: the networks learn metric depth for the focal length they were
+trained with (``train_camera``, at the network resolution). For a camera whose focal length at
+the network resolution is ``f``, an object that the network sees at depth ``Z_net`` is really at
+``Z_net * f / f_train``; the same factor applies to translations. The engine applies it, which
+is why inference always needs intrinsics.
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from undeepvo.errors import CheckpointError, UndeepvoError
+from undeepvo.geometry.camera import Camera
+from undeepvo.geometry.pose import pose_vec_to_matrix
+from undeepvo.models.factory import build_models
+from undeepvo.training.checkpoint import load_checkpoint, load_state_checked
+
+
+def images_to_tensor(images, size) -> torch.Tensor:
+    """uint8 images ``(N, H, W, 3)`` (or a list of ``(H, W, 3)`` / ``(H, W)``) -> ``(N, 3, h, w)`` float in
+    [0, 1] at the network ``size = (w, h)``, resized with antialiased bilinear filtering."""
+    arrays = [np.asarray(im) for im in images]
+    shapes = {a.shape[:2] for a in arrays}
+    if len(shapes) != 1:
+        raise UndeepvoError(f"images of different sizes in one batch: {sorted(shapes)}")
+    batch = np.stack([a if a.ndim == 3 else np.repeat(a[..., None], 3, -1) for a in arrays])
+    x = torch.from_numpy(batch).permute(0, 3, 1, 2).float().div_(255.0)
+    w, h = size
+    if x.shape[-2:] != (h, w):
+        x = F.interpolate(x, size=(h, w), mode="bilinear", align_corners=False, antialias=True)
+    return x
+
+
+class InferenceEngine:
+    """Depth and relative pose from images at the network resolution.
+
+    Args:
+        depth_net, pose_net: the trained networks (put in eval mode).
+        train_camera: intrinsics the networks were trained with, at the network resolution.
+        device: where to run. precision: "fp32" or "bf16" (autocast). channels_last: memory format.
+    """
+
+    def __init__(self, depth_net, pose_net, train_camera: Camera, device="cpu", precision: str = "fp32", channels_last: bool = False):
+        if precision not in ("fp32", "bf16", "fp16"):
+            raise UndeepvoError(f"precision must be fp32, bf16 or fp16, got {precision!r}")
+        self.device = torch.device(device)
+        self.precision = precision
+        self.channels_last = channels_last
+        fmt = torch.channels_last if channels_last else torch.contiguous_format
+        self.depth_net = depth_net.to(self.device, memory_format=fmt).eval()
+        self.pose_net = pose_net.to(self.device, memory_format=fmt).eval()
+        self.train_camera = train_camera
+        self.size = tuple(depth_net.size)
+
+    @classmethod
+    def from_checkpoint(cls, path, device="cpu", precision: str = "fp32", channels_last: bool = False) -> "InferenceEngine":
+        payload = load_checkpoint(path, map_location="cpu")
+        config = payload["config"]
+        try:
+            depth_net, pose_net = build_models(config)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CheckpointError(f"{path}: its config cannot build the networks ({exc})") from None
+        load_state_checked(depth_net, payload["models"].get("depth", {}), path, "depth network")
+        load_state_checked(pose_net, payload["models"].get("pose", {}), path, "pose network")
+        cam = payload.get("train_camera")
+        if not cam:
+            raise CheckpointError(f"{path}: checkpoint has no 'train_camera' (intrinsics at training time)")
+        train_camera = Camera(cam["fx"], cam["fy"], cam["cx"], cam["cy"], int(cam["width"]), int(cam["height"]))
+        engine = cls(depth_net, pose_net, train_camera, device, precision, channels_last)
+        engine.config = config
+        engine.checkpoint_step = int(payload.get("step", 0))
+        return engine
+
+    def focal_scale(self, camera: Camera) -> float:
+        """Factor from network-space metres to real metres for ``camera`` (see module docstring)."""
+        net_camera = camera.resized(*self.size)
+        return net_camera.fx / self.train_camera.fx
+
+    def _context(self):
+        if self.precision == "fp32":
+            return contextlib.nullcontext()
+        dtype = torch.bfloat16 if self.precision == "bf16" else torch.float16
+        return torch.autocast(device_type=self.device.type, dtype=dtype)
+
+    def _to_device(self, x: torch.Tensor) -> torch.Tensor:
+        x = x.to(self.device, non_blocking=True)
+        return x.contiguous(memory_format=torch.channels_last) if self.channels_last else x
+
+    @torch.inference_mode()
+    def depth(self, frames: torch.Tensor, camera: Camera | None = None) -> torch.Tensor:
+        """Metric depth ``(N, 1, h, w)`` float32 for frames ``(N, 3, h, w)`` in [0, 1]."""
+        with self._context():
+            d = self.depth_net(self._to_device(frames))[0].float()
+        return d * (self.focal_scale(camera) if camera is not None else 1.0)
+
+    @torch.inference_mode()
+    def pose_vectors(self, frames_k: torch.Tensor, frames_k1: torch.Tensor, camera: Camera | None = None) -> torch.Tensor:
+        """Pose vectors ``(N, 6)`` of ``T_k_k1`` for frame pairs ``(N, 3, h, w)`` each."""
+        with self._context():
+            p = self.pose_net(self._to_device(frames_k), self._to_device(frames_k1)).float()
+        if camera is not None:
+            p = torch.cat([p[:, :3] * self.focal_scale(camera), p[:, 3:]], 1)
+        return p
+
+    def relative_poses(self, frames_k: torch.Tensor, frames_k1: torch.Tensor, camera: Camera | None = None) -> np.ndarray:
+        """``T_k_k1`` as ``(N, 4, 4)`` float64."""
+        return pose_vec_to_matrix(self.pose_vectors(frames_k, frames_k1, camera).double().cpu()).numpy()
+
+
+def chain_poses(relative: np.ndarray) -> np.ndarray:
+    """Trajectory ``T_w_k`` ``(N+1, 4, 4)`` from relative poses ``T_k_k1`` ``(N, 4, 4)``; ``T_w_0 = I``."""
+    out = np.tile(np.eye(4), (len(relative) + 1, 1, 1))
+    for i, T in enumerate(relative):
+        out[i + 1] = out[i] @ T
+    return out

@@ -1,0 +1,56 @@
+"""Photometric comparison of images: SSIM + L1, as in Monodepth and UnDeepVO."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+
+def ssim(x: torch.Tensor, y: torch.Tensor, c1: float = 0.01**2, c2: float = 0.03**2) -> torch.Tensor:
+    """Per-pixel SSIM over 3x3 windows (Monodepth's variant: box window, reflection padding).
+
+    Args:
+        x, y: ``(B, C, H, W)`` images in [0, 1].
+
+    Returns:
+        ``(B, C, H, W)`` SSIM in [-1, 1] (1 = identical).
+    """
+    if x.shape != y.shape or x.ndim != 4:
+        raise ValueError(f"ssim expects two (B, C, H, W) tensors of one shape, got {tuple(x.shape)}, {tuple(y.shape)}")
+    x = F.pad(x, (1, 1, 1, 1), mode="reflect")
+    y = F.pad(y, (1, 1, 1, 1), mode="reflect")
+    mu_x = F.avg_pool2d(x, 3, 1)
+    mu_y = F.avg_pool2d(y, 3, 1)
+    sigma_x = F.avg_pool2d(x * x, 3, 1) - mu_x**2
+    sigma_y = F.avg_pool2d(y * y, 3, 1) - mu_y**2
+    sigma_xy = F.avg_pool2d(x * y, 3, 1) - mu_x * mu_y
+    num = (2 * mu_x * mu_y + c1) * (2 * sigma_xy + c2)
+    den = (mu_x**2 + mu_y**2 + c1) * (sigma_x + sigma_y + c2)
+    return num / den
+
+
+def photometric_error(synthesized: torch.Tensor, target: torch.Tensor, ssim_weight: float = 0.85) -> torch.Tensor:
+    """The paper's per-pixel appearance error ``l_s (1 - SSIM) / 2 + (1 - l_s) |I - I'|``.
+
+    Args:
+        synthesized, target: ``(B, C, H, W)`` images in [0, 1].
+        ssim_weight: ``lambda_s`` (0.85 in the paper).
+
+    Returns:
+        ``(B, 1, H, W)`` error, averaged over channels.
+    """
+    l1 = (synthesized - target).abs().mean(1, keepdim=True)
+    if ssim_weight == 0:
+        return l1
+    dssim = ((1 - ssim(synthesized, target)) / 2).clamp(0, 1).mean(1, keepdim=True)
+    return ssim_weight * dssim + (1 - ssim_weight) * l1
+
+
+def masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean of ``values`` ``(B, C, H, W)`` over pixels where ``mask`` ``(B, 1, H, W)`` is true.
+
+    Returns 0 (with a gradient path) when the mask is empty, so a batch with no valid pixel
+    cannot turn the loss into NaN.
+    """
+    m = mask.to(values.dtype).expand_as(values)
+    return (values * m).sum() / m.sum().clamp(min=1.0)

@@ -1,0 +1,178 @@
+"""The UnDeepVO loss terms (Li et al., ICRA 2018, Sec. III), each a pure function at one scale.
+
+Notation: ``I`` images ``(B, 3, H, W)`` in [0, 1]; ``D`` depth ``(B, 1, H, W)`` in metres;
+``K`` ``(B, 3, 3)`` intrinsics at this scale; ``baseline`` ``(B,)`` metres; ``T_k_k1``
+``(B, 4, 4)`` the pose of frame k+1 in frame k (see :mod:`undeepvo`). Every function returns a
+scalar loss and, where useful for logging, the synthesised images.
+
+Masks: a synthesised pixel counts only when its source position falls inside the other image
+(and, for the temporal terms, in front of the other camera). Pixels that leave the view are the
+ones no depth or pose could explain.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from undeepvo.geometry.pose import invert_se3
+from undeepvo.geometry.warp import (
+    backproject,
+    depth_to_disparity,
+    full_precision,
+    project,
+    sample_image,
+    transform_points,
+    warp_stereo,
+)
+from undeepvo.losses.photometric import masked_mean, photometric_error
+
+# ---------------------------------------------------------------------------------------------
+# Spatial (stereo) terms
+# ---------------------------------------------------------------------------------------------
+
+
+def stereo_disparities(depth_left, depth_right, K, baseline):
+    """Disparity maps ``D_p = B f / D`` of both views, ``(B, 1, H, W)`` pixels each."""
+    fx = K[:, 0, 0]
+    return depth_to_disparity(depth_left, fx, baseline), depth_to_disparity(depth_right, fx, baseline)
+
+
+def spatial_photometric_loss(left, right, disp_left, disp_right, ssim_weight: float = 0.85):
+    """Left-right photometric consistency in both directions.
+
+    The left view is synthesised from the right one with the left disparity, and vice versa.
+
+    Args:
+        left, right: ``(B, 3, H, W)`` a rectified stereo pair.
+        disp_left, disp_right: ``(B, 1, H, W)`` disparities in pixels.
+
+    Returns:
+        ``(loss, left_from_right, right_from_left)``.
+    """
+    left_from_right, valid_l = warp_stereo(right, disp_left, target_is_left=True)
+    right_from_left, valid_r = warp_stereo(left, disp_right, target_is_left=False)
+    loss = masked_mean(photometric_error(left_from_right, left, ssim_weight), valid_l) + masked_mean(
+        photometric_error(right_from_left, right, ssim_weight), valid_r
+    )
+    return loss, left_from_right, right_from_left
+
+
+def disparity_consistency_loss(disp_left: torch.Tensor, disp_right: torch.Tensor) -> torch.Tensor:
+    """The paper's disparity consistency: each disparity map against the other one synthesised.
+
+    ``D_dis`` of one view is the other view's disparity map warped with this view's disparity.
+    Compared by L1 and expressed as a fraction of the image width, so the weight does not depend
+    on resolution or scale.
+
+    Args:
+        disp_left, disp_right: ``(B, 1, H, W)`` disparities in pixels.
+    """
+    width = disp_left.shape[-1]
+    right_in_left, valid_l = warp_stereo(disp_right, disp_left, target_is_left=True)
+    left_in_right, valid_r = warp_stereo(disp_left, disp_right, target_is_left=False)
+    return (
+        masked_mean((right_in_left - disp_left).abs(), valid_l) + masked_mean((left_in_right - disp_right).abs(), valid_r)
+    ) / width
+
+
+def pose_consistency_loss(pose_left: torch.Tensor, pose_right: torch.Tensor, lambda_p: float = 1.0, lambda_o: float = 1.0):
+    """``L_pos = lambda_p |x_l - x_r| + lambda_o |phi_l - phi_r|`` (mean over the batch).
+
+    Args:
+        pose_left, pose_right: ``(B, 6)`` pose vectors ``(t, euler)`` predicted from the left and
+            from the right image sequence.
+    """
+    if pose_left.shape != pose_right.shape or pose_left.shape[-1] != 6:
+        raise ValueError(f"pose vectors must both be (B, 6), got {tuple(pose_left.shape)}, {tuple(pose_right.shape)}")
+    dt = (pose_left[:, :3] - pose_right[:, :3]).abs().sum(1)
+    dr = (pose_left[:, 3:] - pose_right[:, 3:]).abs().sum(1)
+    return (lambda_p * dt + lambda_o * dr).mean()
+
+
+# ---------------------------------------------------------------------------------------------
+# Temporal terms
+# ---------------------------------------------------------------------------------------------
+
+
+@full_precision
+def _reproject(depth_target, T_source_target, K):
+    """Lift target pixels, move them into the source frame and project them.
+
+    Returns:
+        ``(points_in_source (B,3,H,W), pix (B,2,H,W), in_front (B,1,H,W))``.
+    """
+    points_source = transform_points(T_source_target, backproject(depth_target, K))
+    pix, in_front = project(points_source, K)
+    return points_source, pix, in_front
+
+
+def _temporal_one_way(image_target, depth_target, image_source, depth_source, T_source_target, K, ssim_weight):
+    """Photometric and 3D registration error of one direction (target <- source).
+
+    One bilinear sampling fetches both the source image and the source's own 3D points.
+    """
+    points_target_in_source, pix, in_front = _reproject(depth_target, T_source_target, K)
+    source_points = backproject(depth_source, K)
+    sampled, inside = sample_image(torch.cat([image_source.float(), source_points], 1), pix)
+    valid = inside & in_front
+    synthesized, sampled_points = sampled[:, :3], sampled[:, 3:]
+    photo = masked_mean(photometric_error(synthesized, image_target.float(), ssim_weight), valid)
+    # The paper's L_geo: the target's points transformed into the source frame against the
+    # source's own points at the corresponding pixel (L1, metres).
+    geo = masked_mean((points_target_in_source - sampled_points).abs().sum(1, keepdim=True), valid)
+    return photo, geo, synthesized
+
+
+def temporal_losses(image_k, image_k1, depth_k, depth_k1, T_k_k1, K, ssim_weight: float = 0.85):
+    """Temporal photometric and 3D geometric registration losses, both directions.
+
+    ``I'_k`` is synthesised from ``I_{k+1}`` with ``D_k`` and the transform taking frame-k points
+    into frame k+1 (``T_k1_k``), ``I'_{k+1}`` from ``I_k`` with ``D_{k+1}`` and ``T_k_k1``.
+
+    Args:
+        image_k, image_k1: ``(B, 3, H, W)``.
+        depth_k, depth_k1: ``(B, 1, H, W)``.
+        T_k_k1: ``(B, 4, 4)``.
+        K: ``(B, 3, 3)``.
+
+    Returns:
+        ``(photometric, geometric, synthesized_k, synthesized_k1)``.
+    """
+    T_k1_k = invert_se3(T_k_k1.float())
+    photo_a, geo_a, synth_k = _temporal_one_way(image_k, depth_k, image_k1, depth_k1, T_k1_k, K, ssim_weight)
+    photo_b, geo_b, synth_k1 = _temporal_one_way(image_k1, depth_k1, image_k, depth_k, T_k_k1.float(), K, ssim_weight)
+    return photo_a + photo_b, geo_a + geo_b, synth_k, synth_k1
+
+
+def geometric_registration_loss(depth_k, depth_k1, T_k_k1, K) -> torch.Tensor:
+    """The 3D geometric registration loss alone (both directions), for tests and analysis.
+
+    Args as :func:`temporal_losses`; returns a scalar in metres.
+    """
+    zeros_k = torch.zeros(depth_k.shape[0], 3, *depth_k.shape[-2:], dtype=torch.float32, device=depth_k.device)
+    zeros_k1 = torch.zeros(depth_k1.shape[0], 3, *depth_k1.shape[-2:], dtype=torch.float32, device=depth_k1.device)
+    _, geo, _, _ = temporal_losses(zeros_k, zeros_k1, depth_k, depth_k1, T_k_k1, K, ssim_weight=0.0)
+    return geo
+
+
+# ---------------------------------------------------------------------------------------------
+# Regulariser
+# ---------------------------------------------------------------------------------------------
+
+
+def edge_aware_smoothness(depth: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
+    """Edge-aware first-order smoothness of depth (the paper's L_smo).
+
+    Depth is divided by its per-image mean first, so the term does not favour shrinking the
+    scene (which would otherwise lower every gradient).
+
+    Args:
+        depth: ``(B, 1, H, W)``.
+        image: ``(B, 3, H, W)``.
+    """
+    d = depth / depth.mean(dim=(2, 3), keepdim=True).clamp(min=1e-6)
+    dx = (d[..., :, 1:] - d[..., :, :-1]).abs()
+    dy = (d[..., 1:, :] - d[..., :-1, :]).abs()
+    ix = (image[..., :, 1:] - image[..., :, :-1]).abs().mean(1, keepdim=True)
+    iy = (image[..., 1:, :] - image[..., :-1, :]).abs().mean(1, keepdim=True)
+    return (dx * torch.exp(-ix)).mean() + (dy * torch.exp(-iy)).mean()

@@ -1,0 +1,99 @@
+"""The complete UnDeepVO objective over all scales, weighted by the config's ``loss`` section."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from undeepvo.geometry.camera import scale_intrinsics
+from undeepvo.geometry.pose import pose_vec_to_matrix
+from undeepvo.losses.terms import (
+    disparity_consistency_loss,
+    edge_aware_smoothness,
+    pose_consistency_loss,
+    spatial_photometric_loss,
+    stereo_disparities,
+    temporal_losses,
+)
+
+TERMS = (
+    "spatial_photometric",
+    "disparity_consistency",
+    "pose_consistency",
+    "temporal_photometric",
+    "geometric_registration",
+    "smoothness",
+)
+
+
+def _resize(image: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    if image.shape[-2:] == like.shape[-2:]:
+        return image
+    return F.interpolate(image, size=like.shape[-2:], mode="area")
+
+
+def undeepvo_loss(images: dict, depths: dict, poses: dict, K: torch.Tensor, baseline: torch.Tensor, weights: dict):
+    """Total loss and its terms.
+
+    Args:
+        images: ``{"left_k", "left_k1", "right_k", "right_k1"}`` -> ``(B, 3, H, W)`` in [0, 1].
+        depths: the same keys -> list over scales of ``(B, 1, H_s, W_s)`` depth, finest first.
+        poses: ``{"left", "right"}`` -> ``(B, 6)`` pose vectors ``T_k_k1`` from each sequence.
+        K: ``(B, 3, 3)`` intrinsics at the input resolution; baseline: ``(B,)`` metres.
+        weights: the config's ``loss`` section.
+
+    Returns:
+        ``(total, terms, visuals)``: scalar loss, dict of detached per-term values (weighted sums
+        over scales, before the term weight) and finest-scale synthesised images for logging.
+    """
+    num_scales = int(weights["num_scales"])
+    H, W = images["left_k"].shape[-2:]
+    sums = {name: images["left_k"].new_zeros(()) for name in TERMS}
+    sides = ("left", "right") if weights.get("temporal_both_sides", True) else ("left",)
+    T = {side: pose_vec_to_matrix(poses[side].float()) for side in sides}
+    visuals = {}
+    for s in range(num_scales):
+        like = depths["left_k"][s]
+        h, w = like.shape[-2:]
+        K_s = scale_intrinsics(K.float(), w / W, h / H)
+        img = {name: _resize(im.float(), like) for name, im in images.items()}
+        d = {name: pyramid[s].float() for name, pyramid in depths.items()}
+        for t in ("k", "k1"):
+            disp_l, disp_r = stereo_disparities(d[f"left_{t}"], d[f"right_{t}"], K_s, baseline.float())
+            photo, l_from_r, _ = spatial_photometric_loss(img[f"left_{t}"], img[f"right_{t}"], disp_l, disp_r, weights["ssim_weight"])
+            sums["spatial_photometric"] = sums["spatial_photometric"] + photo
+            sums["disparity_consistency"] = sums["disparity_consistency"] + disparity_consistency_loss(disp_l, disp_r)
+            if s == 0 and t == "k":
+                visuals["left_from_right"] = l_from_r.detach()
+        for side in sides:
+            photo, geo, synth_k, _ = temporal_losses(
+                img[f"{side}_k"], img[f"{side}_k1"], d[f"{side}_k"], d[f"{side}_k1"], T[side], K_s, weights["ssim_weight"]
+            )
+            sums["temporal_photometric"] = sums["temporal_photometric"] + photo
+            sums["geometric_registration"] = sums["geometric_registration"] + geo
+            if s == 0 and side == "left":
+                visuals["left_k_from_k1"] = synth_k.detach()
+        smooth = sum(edge_aware_smoothness(d[name], img[name]) for name in d) / 2**s
+        sums["smoothness"] = sums["smoothness"] + smooth
+    sums = {k: v / num_scales for k, v in sums.items()}
+    sums["pose_consistency"] = pose_consistency_loss(
+        poses["left"].float(), poses["right"].float(), weights["pose_lambda_p"], weights["pose_lambda_o"]
+    )
+    total = sum(weights[name] * sums[name] for name in TERMS)
+    return total, {k: v.detach() for k, v in sums.items()}, visuals
+
+
+class UnDeepVOLoss(nn.Module):
+    """Thin module wrapper around :func:`undeepvo_loss` holding the term weights."""
+
+    def __init__(self, weights: dict):
+        super().__init__()
+        missing = [k for k in TERMS + ("ssim_weight", "num_scales", "pose_lambda_p", "pose_lambda_o") if k not in weights]
+        if missing:
+            raise ValueError(f"loss weights missing: {missing}")
+        self.weights = dict(weights)
+
+    def forward(self, images, depths, poses, K, baseline):
+        with torch.autocast(device_type=K.device.type, enabled=False):
+            return undeepvo_loss(images, depths, poses, K, baseline, self.weights)

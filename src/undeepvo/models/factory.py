@@ -1,0 +1,17 @@
+"""Build both networks from a resolved config (see :mod:`undeepvo.config`)."""
+
+from __future__ import annotations
+
+from undeepvo.models.depth_net import DepthNet
+from undeepvo.models.pose_net import PoseNet
+
+
+def build_models(config: dict) -> tuple[DepthNet, PoseNet]:
+    """``(depth_net, pose_net)`` for ``config["data"]["size"]`` and ``config["model"]``."""
+    size = tuple(config["data"]["size"])
+    m = config["model"]
+    depth_net = DepthNet(size, width=m["width"], min_depth=m["min_depth"], max_depth=m["max_depth"])
+    pose_net = PoseNet(
+        size, width=m["width"], translation_scale=m["translation_scale"], rotation_scale=m["rotation_scale"]
+    )
+    return depth_net, pose_net

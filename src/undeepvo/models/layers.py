@@ -1,0 +1,36 @@
+"""Small building blocks shared by the networks."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+
+# ImageNet-like statistics; networks take images in [0, 1] and normalise internally so that
+# callers (training, inference, exported models) never need to know them.
+IMAGE_MEAN = 0.45
+IMAGE_STD = 0.225
+
+
+def scaled_channels(channels: int, width: float) -> int:
+    """Channel count after applying the width multiplier (at least 4)."""
+    return max(4, int(round(channels * width)))
+
+
+def conv(in_ch: int, out_ch: int, kernel: int, stride: int, act: type[nn.Module]) -> nn.Sequential:
+    """Convolution with 'same'-style padding followed by an activation."""
+    return nn.Sequential(nn.Conv2d(in_ch, out_ch, kernel, stride, padding=kernel // 2), act(inplace=True))
+
+
+def normalize_images(x: torch.Tensor) -> torch.Tensor:
+    """Map images in ``[0, 1]`` to roughly zero mean, unit variance."""
+    return (x - IMAGE_MEAN) / IMAGE_STD
+
+
+def check_input(x: torch.Tensor, channels: int, size: tuple[int, int], name: str) -> None:
+    """Raise a clear error unless ``x`` is ``(B, channels, H, W)`` with ``(W, H) == size``."""
+    W, H = size
+    if x.ndim != 4 or x.shape[1] != channels or tuple(x.shape[-2:]) != (H, W):
+        raise ValueError(
+            f"{name} expects (B, {channels}, {H}, {W}) images (the size it was built for, W x H = {W}x{H}), "
+            f"got {tuple(x.shape)}"
+        )
