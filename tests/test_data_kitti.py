@@ -112,13 +112,16 @@ def test_real_unlabelled_calib_is_rejected_naming_line_1():
 
 
 def kitti_like_projections(fx=200.0, cx=31.5, cy=15.5, baseline=0.54) -> dict:
-    """P0..P3 of a rectified rig: cam 2 sits 6 cm left of cam 0 (as in KITTI); cam 1 and 3 sit ``baseline`` metres right of cam 0 and 2."""
+    """P0..P3 of a rectified rig: cam 2 sits 6 cm left of cam 0 (as in KITTI), cam 1 and 3 sit
+    ``baseline`` metres right of cam 0 and 2."""
     K = np.array([[fx, 0.0, cx], [0.0, fx, cy], [0.0, 0.0, 1.0]])
 
     def projection(x_offset_m):
         return np.hstack([K, (K @ np.array([-x_offset_m, 0.0, 0.0]))[:, None]])
 
-    return {"P0": projection(0.0), "P1": projection(baseline), "P2": projection(-0.06), "P3": projection(-0.06 + baseline)}
+    return {
+        "P0": projection(0.0), "P1": projection(baseline), "P2": projection(-0.06), "P3": projection(-0.06 + baseline)
+    }  # fmt: skip
 
 
 def make_sequence(root: Path, name="00", frames=3, size=(64, 32), seed=0) -> Path:

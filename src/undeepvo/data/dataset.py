@@ -136,7 +136,7 @@ class StereoPairDataset(Dataset):
                 f"{self.root}: argument 'sequences' is empty; name at least one of "
                 f"{', '.join(available) if available else '(none found under sequences/)'}"
             )
-        if len(size) != 2 or any(int(v) != v or v <= 0 for v in size):
+        if len(size) != 2 or not all(isinstance(v, (int, np.integer)) and v > 0 for v in size):
             raise ValueError(f"size must be (width, height) in positive pixels, got {size!r}")
         self.width, self.height = int(size[0]), int(size[1])
         self.augment = bool(augment)
@@ -195,13 +195,19 @@ class StereoPairDataset(Dataset):
 
     @property
     def camera(self) -> Camera:
-        """The left camera at the network size, when all sequences share it (else use ``sample["K"]``)."""
+        """The left camera at the network size, when all sequences share it (else use ``sample["K"]``).
+
+        Raises:
+            DataError: the sequences have different intrinsics (e.g. KITTI 00-02 vs 04-10); the
+                per-sample ``K`` or :attr:`cameras` then say which camera each sample comes from.
+        """
         first = self.cameras[0]
         for seq, cam in zip(self.sequences, self.cameras):
             if not np.allclose(cam.K, first.K, rtol=1e-6, atol=1e-6):
-                raise ValueError(
-                    f"sequences {self.sequences[0].name} and {seq.name} have different intrinsics; "
-                    "use the per-sample K or dataset.cameras"
+                raise DataError(
+                    f"{seq.path / 'calib.txt'}: left camera (fx {cam.fx:.3f}, cx {cam.cx:.3f} at the network size) "
+                    f"differs from sequence {self.sequences[0].name}'s (fx {first.fx:.3f}, cx {first.cx:.3f}); "
+                    "no single dataset camera, use the per-sample K or dataset.cameras"
                 )
         return first
 
@@ -279,7 +285,8 @@ class StereoPairDataset(Dataset):
         return {
             "gt_T_k_k1": T_k_k1,
             "has_gt_pose": torch.tensor(poses is not None),
-            "gt_depth_k": torch.from_numpy(depth)[None] if depth is not None else torch.zeros(1, self.height, self.width),
+            # A copy: the cached array must not be reachable from (and modified through) a sample.
+            "gt_depth_k": torch.tensor(depth)[None] if depth is not None else torch.zeros(1, self.height, self.width),
             "has_gt_depth": torch.tensor(depth is not None),
         }
 
@@ -303,14 +310,14 @@ class StereoPairDataset(Dataset):
 
     def _load_all(self):
         """Decode and resize every image once: per sequence ``(N, H, W, C)`` uint8 (and depth if asked)."""
+        size = (self.width, self.height)
         lefts, rights, depths = [], [], []
         for seq in self.sequences:
-            lefts.append(np.stack([resize_image(seq.read_left(i), self.width, self.height) for i in range(len(seq))]))
-            rights.append(np.stack([resize_image(seq.read_right(i), self.width, self.height) for i in range(len(seq))]))
-            if self.include_gt and seq.has_depth():
-                depths.append(np.stack([resize_depth(seq.read_depth(i), self.width, self.height) for i in range(len(seq))]))
-            else:
-                depths.append(None)
+            frames = range(len(seq))
+            lefts.append(np.stack([resize_image(seq.read_left(i), *size) for i in frames]))
+            rights.append(np.stack([resize_image(seq.read_right(i), *size) for i in frames]))
+            wants_depth = self.include_gt and seq.has_depth()
+            depths.append(np.stack([resize_depth(seq.read_depth(i), *size) for i in frames]) if wants_depth else None)
         return lefts, rights, depths
 
     def _measure_turn_shifts(self) -> np.ndarray:

@@ -93,7 +93,7 @@ def format_depth_table(result: dict) -> str:
         scale_text = "no scaling (absolute metric depth)"
     lines = [
         f"Depth: {result['num_images']} images, {result['valid_pixels']} valid pixels, "
-        f"GT in ({result['min_depth']:g}, {result['max_depth']:g}] m, crop {result['crop']}, {scale_text}; "
+        f"GT in ({result['min_depth']:g}, {result['max_depth']:g}] m, {crop_text}, {scale_text}; "
         "metrics averaged over images",
         "".join(f"{label:>10}" for label in labels),
         "".join(_num(result["metrics"][n], 4, 10) for n in names),

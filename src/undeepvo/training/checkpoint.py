@@ -72,3 +72,22 @@ def load_state_checked(module: torch.nn.Module, state: dict, path, name: str) ->
     except RuntimeError as exc:
         first = str(exc).splitlines()
         raise CheckpointError(f"{path}: {name} weights do not match the model built from its config ({' '.join(first[:2])[:300]})") from None
+
+
+def save_model_checkpoint(path, config: dict, depth_net, pose_net, train_camera) -> Path:
+    """Write an inference-only checkpoint (no optimizer state) that :func:`load_checkpoint` and
+    :meth:`undeepvo.inference.engine.InferenceEngine.from_checkpoint` accept.
+
+    Args:
+        train_camera: :class:`~undeepvo.geometry.camera.Camera` at the network resolution.
+    """
+    cam = train_camera
+    return save_checkpoint(
+        path,
+        {
+            "config": config,
+            "models": {"depth": depth_net.state_dict(), "pose": pose_net.state_dict()},
+            "train_camera": {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy, "width": cam.width, "height": cam.height},
+            "step": 0,
+        },
+    )

@@ -367,7 +367,7 @@ class Trainer:
         if self.writer is None:
             return
         if self.step % self.tcfg["log_every"] == 0:
-            self.writer.add_scalar("loss/total", float(total), self.step)
+            self.writer.add_scalar("loss/total", float(total.detach()), self.step)
             for name in TERMS:
                 self.writer.add_scalar(f"loss/{name}", float(terms[name]), self.step)
             self.writer.add_scalar("lr", self.optimizer.param_groups[0]["lr"], self.step)
