@@ -107,7 +107,8 @@ def test_image_without_valid_pixel_is_skipped_and_listed():
 def test_crops_match_monodepth_boxes():
     mask = crop_mask(375, 1242, "garg")
     rows, cols = np.nonzero(mask.any(axis=1))[0], np.nonzero(mask.any(axis=0))[0]
-    # int(0.40810811 * 375) = 153, int(0.99189189 * 375) = 371, int(0.03594771 * 1242) = 44, int(0.96405229 * 1242) = 1197
+    # int(0.40810811 * 375) = 153, int(0.99189189 * 375) = 371,
+    # int(0.03594771 * 1242) = 44, int(0.96405229 * 1242) = 1197
     assert (rows[0], rows[-1] + 1, cols[0], cols[-1] + 1) == (153, 371, 44, 1197)
     mask = crop_mask(375, 1242, "eigen")
     rows, cols = np.nonzero(mask.any(axis=1))[0], np.nonzero(mask.any(axis=0))[0]
@@ -240,7 +241,8 @@ def test_cli_eval_depth_writes_json(tmp_path, capsys):
     assert result["scaling"]["median_scaling"] is True
     assert result["scaling"]["scale_mean"] == pytest.approx(1 / 1.1, rel=1e-3)
     assert result["metrics"]["abs_rel"] == pytest.approx(0.0, abs=1e-3)
-    assert result["valid_pixels"] > 0 and set(result["metrics"]) == {"abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"}
+    assert result["valid_pixels"] > 0
+    assert set(result["metrics"]) == {"abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"}
 
 
 def test_cli_eval_depth_error_is_one_line(tmp_path, capsys):

@@ -32,7 +32,8 @@ def add_parser(subparsers) -> None:
     odom.add_argument("--est", required=True,
                       help="estimated pose file, or folder of NN.txt (12 numbers a line, or 13: frame index + 12)")
     odom.add_argument("--align", choices=("none", "se3", "sim3"), default=ODOM_ALIGN_DEFAULT,
-                      help=f"ATE alignment shown in the table and plots (default {ODOM_ALIGN_DEFAULT}; JSON has all three)")
+                      help=f"ATE alignment shown in the table and plots (default {ODOM_ALIGN_DEFAULT}; "
+                      "JSON has all three)")
     odom.add_argument("--precision", choices=("float32", "float64"), default="float32",
                       help="arithmetic of the relative error: float32 mirrors the devkit (default), float64 is exact")
     odom.add_argument("--json", metavar="FILE", help="write all results as JSON")
@@ -68,7 +69,8 @@ def run_odometry(args) -> int:
     gt, est, inputs = load_odometry_inputs(args.gt, args.est)
     for name, info in inputs.items():
         if info["format"] == "indexed":
-            print(f"{name}: {info['est_file']} is indexed; matched {info['frames']} of {info['gt_frames']} GT frames by index")
+            print(f"{name}: {info['est_file']} is indexed; matched {info['frames']} of "
+                  f"{info['gt_frames']} GT frames by index")
     result = evaluate_odometry(gt, est, precision=args.precision)
     result["inputs"] = inputs
     result["headline_align"] = args.align

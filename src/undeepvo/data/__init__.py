@@ -1,5 +1,7 @@
 """Data layer: KITTI odometry readers, the training dataset and its augmentation."""
 
+from undeepvo.data.augment import photometric_augment, sample_photometric_params, turn_shift
+from undeepvo.data.dataset import StereoPairDataset
 from undeepvo.data.kitti import (
     KittiCalib,
     KittiSequence,
@@ -15,6 +17,10 @@ from undeepvo.data.kitti import (
 )
 
 __all__ = [
+    "StereoPairDataset",
+    "photometric_augment",
+    "sample_photometric_params",
+    "turn_shift",
     "KittiCalib",
     "KittiSequence",
     "read_calib",

@@ -302,7 +302,8 @@ class KittiSequence:
 
     @property
     def T_cam0_left(self) -> np.ndarray:
-        """``(4, 4)`` transform from the left camera's frame to cam0's (rectified: a pure x shift)."""
+        """``(4, 4)`` transform from the left camera's frame to cam0's: a translation by the left camera's
+        optical centre (rectified cameras share orientation; KITTI's P2 centre is (-0.060, 0.001, -0.004) m)."""
         T = np.eye(4)
         T[:3, 3] = self.calib.center(self.left_cam)
         return T

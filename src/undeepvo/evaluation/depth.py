@@ -77,7 +77,9 @@ def crop_mask(height: int, width: int, crop: str | None) -> np.ndarray:
     return mask
 
 
-def valid_mask(gt: np.ndarray, min_depth: float = MIN_DEPTH_M, max_depth: float = MAX_DEPTH_M, crop: str | None = None) -> np.ndarray:
+def valid_mask(
+    gt: np.ndarray, min_depth: float = MIN_DEPTH_M, max_depth: float = MAX_DEPTH_M, crop: str | None = None
+) -> np.ndarray:
     """``(H, W)`` bool: GT in ``(min_depth, max_depth]`` (NaN is invalid) and inside ``crop``."""
     gt = np.asarray(gt)
     if gt.ndim != 2:
@@ -381,5 +383,7 @@ def evaluate_depth_files(gt_path, pred_path, *, resize_pred: bool = False, **opt
     pred = load_depth_frames(pred_path)
     matched = MatchedPredictions(gt, pred, resize_pred)
     result = evaluate_depth_arrays(gt, matched, names=gt.names, **options)
-    result.update(gt=str(gt_path), pred=str(pred_path), resize_pred=bool(resize_pred), unused_predictions=matched.unused)
+    result.update(
+        gt=str(gt_path), pred=str(pred_path), resize_pred=bool(resize_pred), unused_predictions=matched.unused
+    )
     return result

@@ -394,7 +394,9 @@ def rpe(gt: np.ndarray, est: np.ndarray, delta: int = 1) -> dict:
 # ---------------------------------------------------------------------------------------------
 
 
-def snippet_errors(gt: np.ndarray, est: np.ndarray, snippet_length: int = SNIPPET_LENGTH) -> tuple[np.ndarray, np.ndarray]:
+def snippet_errors(
+    gt: np.ndarray, est: np.ndarray, snippet_length: int = SNIPPET_LENGTH
+) -> tuple[np.ndarray, np.ndarray]:
     """Per-snippet ATE of SfMLearner's ``compute_ate`` for every snippet start (stride 1).
 
     For the snippet of frames ``i .. i+n-1`` both trajectories are re-expressed relative to frame
@@ -454,7 +456,9 @@ def _snippet_summary(sfm: np.ndarray, rmse: np.ndarray, snippet_length: int) -> 
 # ---------------------------------------------------------------------------------------------
 
 
-def evaluate_sequence(gt: np.ndarray, est: np.ndarray, precision: str = DEFAULT_PRECISION) -> tuple[dict, SegmentErrors]:
+def evaluate_sequence(
+    gt: np.ndarray, est: np.ndarray, precision: str = DEFAULT_PRECISION
+) -> tuple[dict, SegmentErrors]:
     """All metrics of one sequence. Returns the JSON-ready dict and its segments (for pooling)."""
     gt, est = _check_pair(gt, est)
     segments = relative_errors(gt, est, precision=precision)
@@ -639,7 +643,9 @@ def _read_indexed(path: Path, lines: list[str]) -> tuple[np.ndarray, np.ndarray]
         if index < 0 or index != int(index):
             raise DataError(f"{where(path, lineno)}: frame index {values[0]:g} is not a whole number >= 0")
         if indices and int(index) <= indices[-1]:
-            raise DataError(f"{where(path, lineno)}: frame index {int(index)} does not increase (previous {indices[-1]})")
+            raise DataError(
+                f"{where(path, lineno)}: frame index {int(index)} does not increase (previous {indices[-1]})"
+            )
         indices.append(int(index))
         rows.append(values[1:])
     poses = np.tile(np.eye(4), (len(rows), 1, 1))

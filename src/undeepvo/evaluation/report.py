@@ -62,7 +62,10 @@ def format_odometry_table(result: dict, align: str = "se3") -> str:
 
 def format_per_length_table(entry: dict, title: str = "pooled") -> str:
     """Errors per segment length of one ``sequences[name]`` or ``pooled`` entry."""
-    lines = [f"per segment length ({title}):", f"{'length (m)':>10}{'t_rel (%)':>11}{'r_rel (deg/100m)':>18}{'segments':>10}"]
+    lines = [
+        f"per segment length ({title}):",
+        f"{'length (m)':>10}{'t_rel (%)':>11}{'r_rel (deg/100m)':>18}{'segments':>10}",
+    ]
     for row in entry["per_length"]:
         lines.append(
             f"{row['length_m']:>10.0f}{_num(row['t_rel'], 3, 11)}{_num(row['r_rel'], 3, 18)}{row['segments']:>10}"
@@ -88,9 +91,12 @@ def format_depth_table(result: dict) -> str:
     labels = ["abs_rel", "sq_rel", "rmse", "rmse_log", "d<1.25", "d<1.25^2", "d<1.25^3"]
     scaling = result["scaling"]
     if scaling["median_scaling"]:
-        scale_text = f"per-image median scaling (scale mean {scaling['scale_mean']:.4f}, std {scaling['scale_std']:.4f})"
+        scale_text = (
+            f"per-image median scaling (scale mean {scaling['scale_mean']:.4f}, std {scaling['scale_std']:.4f})"
+        )
     else:
         scale_text = "no scaling (absolute metric depth)"
+    crop_text = f"crop {result['crop']}" if result["crop"] else "no crop"
     lines = [
         f"Depth: {result['num_images']} images, {result['valid_pixels']} valid pixels, "
         f"GT in ({result['min_depth']:g}, {result['max_depth']:g}] m, {crop_text}, {scale_text}; "

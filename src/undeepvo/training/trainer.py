@@ -61,6 +61,21 @@ def resolve_sequences(root: Path, config: dict) -> tuple[list[str], list[str]]:
     return train, val
 
 
+def reference_camera(cameras):
+    """The camera stored as ``train_camera`` for focal-length normalisation at inference.
+
+    Sequences may differ slightly (KITTI 00-02, 03 and 04-10 have fx 718.9, 721.5 and 707.1 px);
+    the losses use each sample's own K, and inference normalises by the median camera.
+    """
+    import numpy as np
+
+    from undeepvo.geometry.camera import Camera
+
+    median = lambda attr: float(np.median([getattr(c, attr) for c in cameras]))  # noqa: E731
+    first = cameras[0]
+    return Camera(median("fx"), median("fy"), median("cx"), median("cy"), first.width, first.height)
+
+
 class Trainer:
     """Owns the model, optimizer, data and run folder of one training run.
 
@@ -141,7 +156,7 @@ class Trainer:
                 f"{self.root}: {len(self.dataset)} training pairs are fewer than one batch per process "
                 f"(batch {self.tcfg['batch_size']} x {self.dist.world_size} processes)"
             )
-        self.train_camera = self.dataset.camera
+        self.train_camera = reference_camera(self.dataset.cameras)
 
     def _build_model(self) -> None:
         dev = self.dist.device
