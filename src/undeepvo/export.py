@@ -1,0 +1,420 @@
+"""Deployable exports of the two networks: ONNX (for ONNX Runtime) and TorchScript.
+
+An export folder holds
+
+* ``pose.onnx`` / ``pose.pt``: ``(frame_k (B, 3, H, W), frame_k1 (B, 3, H, W)) -> pose (B, 6)``,
+  the vector ``(tx, ty, tz, rx, ry, rz)`` of ``T_k_k1`` in metres and radians, ``R = Rz Ry Rx``;
+* ``depth.onnx`` / ``depth.pt``: ``image (B, 3, H, W) -> depth (B, 1, H, W)`` in metres, the finest
+  scale only (the coarser training scales are dropped by :class:`FinestDepth`);
+* ``export.json``: the manifest (input size, training intrinsics, conventions, units).
+
+Images are RGB float32 in [0, 1], NCHW. The batch dimension is dynamic; ``H`` and ``W`` are fixed
+to the size the networks were trained at, because the pose network's fully connected layers and
+the learned metric scale both depend on it.
+
+Focal-length normalisation (see :mod:`undeepvo.inference.engine`): the networks output metres for
+the training camera. For another camera whose focal length at the network resolution is
+``fx_net``, multiply depth and translation by ``fx_net / train_fx``.
+
+Both formats refuse other input sizes with a message naming the expected and the given size:
+:class:`OnnxModels` and :class:`TorchScriptModels` check before running (raising
+:class:`~undeepvo.errors.UndeepvoError`), and a TorchScript file loaded on its own with
+``torch.jit.load`` checks inside the graph (a ``torch.jit.Error`` carrying ``ValueError: ...``).
+The ONNX graph's fixed H/W makes ONNX Runtime itself refuse other sizes, less readably.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from undeepvo import __version__
+from undeepvo.errors import CheckpointError, ConfigError, UndeepvoError
+from undeepvo.geometry.camera import Camera
+
+FORMATS = ("onnx", "torchscript")
+SUFFIX = {"onnx": ".onnx", "torchscript": ".pt"}
+MANIFEST = "export.json"
+MANIFEST_FORMAT = "undeepvo-export"
+MANIFEST_VERSION = 1
+POSE_CONVENTION = "(tx,ty,tz,rx,ry,rz), T_k_k1, R = Rz Ry Rx"
+FOCAL_NOTE = (
+    "depth and translation are metric for the training camera (train_camera); for another camera "
+    "whose focal length at the network resolution is fx_net, multiply depth and translation by fx_net / train_fx"
+)
+
+
+# -- wrappers that fix what is exported ---------------------------------------------------------
+
+
+class FinestDepth(nn.Module):
+    """``image (B, 3, H, W) -> depth (B, 1, H, W)`` metres: the finest scale of a DepthNet."""
+
+    def __init__(self, depth_net: nn.Module):
+        super().__init__()
+        self.depth_net = depth_net
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        return self.depth_net(image)[0]
+
+
+class SizeCheckedDepth(nn.Module):
+    """Scriptable guard around a traced depth network: refuses images of another size.
+
+    Tracing bakes the spatial sizes of the interpolations into the graph, so a wrong size would
+    otherwise fail somewhere inside with a shape mismatch; this check names both sizes instead.
+    """
+
+    def __init__(self, inner: nn.Module, width: int, height: int):
+        super().__init__()
+        self.inner = inner
+        self.width = width
+        self.height = height
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        if image.dim() != 4 or image.size(1) != 3 or image.size(2) != self.height or image.size(3) != self.width:
+            raise ValueError(
+                f"depth network expects (B, 3, {self.height}, {self.width}) images "
+                f"(W x H = {self.width}x{self.height}), got {list(image.shape)}"
+            )
+        return self.inner(image)
+
+
+class SizeCheckedPose(nn.Module):
+    """Scriptable guard around a traced pose network: refuses frames of another size."""
+
+    def __init__(self, inner: nn.Module, width: int, height: int):
+        super().__init__()
+        self.inner = inner
+        self.width = width
+        self.height = height
+
+    def forward(self, frame_k: torch.Tensor, frame_k1: torch.Tensor) -> torch.Tensor:
+        for frame in (frame_k, frame_k1):
+            if frame.dim() != 4 or frame.size(1) != 3 or frame.size(2) != self.height or frame.size(3) != self.width:
+                raise ValueError(
+                    f"pose network expects (B, 3, {self.height}, {self.width}) frames "
+                    f"(W x H = {self.width}x{self.height}), got {list(frame.shape)}"
+                )
+        if frame_k.size(0) != frame_k1.size(0):
+            raise ValueError(f"pose network needs as many frames k as k+1, got {frame_k.size(0)} and {frame_k1.size(0)}")
+        return self.inner(frame_k, frame_k1)
+
+
+def _example_inputs(size, batch: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+    """Two random images ``(batch, 3, H, W)`` in [0, 1] for tracing."""
+    W, H = size
+    generator = torch.Generator().manual_seed(0)
+    return torch.rand(batch, 3, H, W, generator=generator), torch.rand(batch, 3, H, W, generator=generator)
+
+
+def _quiet_trace():
+    """Silence the TracerWarnings of ``check_input``: the size checks it makes are constant in
+    the traced graph on purpose (H and W are fixed; the guards above re-check them)."""
+    ctx = warnings.catch_warnings()
+    ctx.__enter__()
+    warnings.simplefilter("ignore", torch.jit.TracerWarning)
+    return ctx
+
+
+# -- export -------------------------------------------------------------------------------------
+
+
+def export_onnx(depth_net: nn.Module, pose_net: nn.Module, out_dir, opset: int | None = None) -> dict[str, Path]:
+    """Write ``out_dir/pose.onnx`` and ``out_dir/depth.onnx`` with a dynamic batch dimension.
+
+    Uses the TorchScript-based exporter (``dynamo=False``): it needs only the ``onnx`` package,
+    while the dynamo exporter also needs ``onnxscript``; for these plain conv nets both give the
+    same graph. ``opset=None`` takes torch's default.
+
+    Returns ``{"pose": path, "depth": path}``.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    size = tuple(depth_net.size)
+    frame_k, frame_k1 = _example_inputs(size)
+    paths = {"pose": out_dir / "pose.onnx", "depth": out_dir / "depth.onnx"}
+    batch = {0: "batch"}
+    jobs = (
+        (pose_net, (frame_k, frame_k1), paths["pose"], ["frame_k", "frame_k1"], ["pose"]),
+        (FinestDepth(depth_net), (frame_k,), paths["depth"], ["image"], ["depth"]),
+    )
+    for module, args, path, inputs, outputs in jobs:
+        ctx = _quiet_trace()
+        try:
+            torch.onnx.export(
+                module.eval(), args, str(path), dynamo=False, opset_version=opset,
+                input_names=inputs, output_names=outputs, dynamic_axes={name: batch for name in inputs + outputs},
+            )
+        except (ValueError, torch.onnx.errors.OnnxExporterError) as exc:
+            # Typically an opset this torch cannot write; the user can pick another.
+            raise ConfigError(f"ONNX export of {path.name} failed (opset {opset}): {str(exc).splitlines()[0][:300]}") from None
+        finally:
+            ctx.__exit__(None, None, None)
+    return paths
+
+
+def export_torchscript(depth_net: nn.Module, pose_net: nn.Module, out_dir) -> dict[str, Path]:
+    """Write ``out_dir/pose.pt`` and ``out_dir/depth.pt`` (load with ``torch.jit.load``).
+
+    The networks are traced (their Python-side size checks and ModuleDict lookups are not
+    scriptable) and then wrapped in scripted size guards, so a wrong input size still fails
+    with a message naming both sizes. Returns ``{"pose": path, "depth": path}``.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    W, H = tuple(depth_net.size)
+    frame_k, frame_k1 = _example_inputs((W, H))
+    ctx = _quiet_trace()
+    try:
+        pose_traced = torch.jit.trace(pose_net.eval(), (frame_k, frame_k1))
+        depth_traced = torch.jit.trace(FinestDepth(depth_net).eval(), (frame_k,))
+    finally:
+        ctx.__exit__(None, None, None)
+    paths = {"pose": out_dir / "pose.pt", "depth": out_dir / "depth.pt"}
+    torch.jit.script(SizeCheckedPose(pose_traced, W, H)).save(str(paths["pose"]))
+    torch.jit.script(SizeCheckedDepth(depth_traced, W, H)).save(str(paths["depth"]))
+    return paths
+
+
+def build_manifest(fmt: str, depth_net, pose_net, train_camera: Camera | None, opset: int | None = None, source: dict | None = None) -> dict:
+    """The ``export.json`` contents: everything a user of the files needs besides the files."""
+    W, H = tuple(depth_net.size)
+    cam = None
+    if train_camera is not None:
+        cam = {k: getattr(train_camera, k) for k in ("fx", "fy", "cx", "cy", "width", "height")}
+    return {
+        "format": MANIFEST_FORMAT,
+        "format_version": MANIFEST_VERSION,
+        "package_version": __version__,
+        "backend": fmt,
+        "opset": opset,
+        "files": {"pose": f"pose{SUFFIX[fmt]}", "depth": f"depth{SUFFIX[fmt]}"},
+        "input": {
+            "width": W, "height": H, "layout": "NCHW", "dtype": "float32",
+            "values": "RGB in [0, 1] (the networks normalise internally)",
+            "batch": "dynamic; width and height fixed to the training size",
+        },
+        "train_camera": cam,
+        "pose": {
+            "inputs": ["frame_k", "frame_k1"], "output": "pose", "shape": "(B, 6)",
+            "convention": POSE_CONVENTION, "units": "metres, radians",
+        },
+        "depth": {
+            "inputs": ["image"], "output": "depth", "shape": "(B, 1, H, W)", "units": "metres",
+            "range": [float(depth_net.min_depth), float(depth_net.max_depth)], "scale": "finest only",
+        },
+        "focal_normalisation": FOCAL_NOTE,
+        "source": source or {},
+    }
+
+
+def export_networks(depth_net, pose_net, out_dir, fmt: str, train_camera: Camera | None = None, opset: int | None = None, source: dict | None = None) -> Path:
+    """Export both networks in ``fmt`` (``"onnx"`` or ``"torchscript"``) and write the manifest.
+
+    Returns the path of ``out_dir/export.json``.
+    """
+    if fmt not in FORMATS:
+        raise ConfigError(f"unknown export format {fmt!r} (choose from {', '.join(FORMATS)})")
+    if opset is not None and fmt != "onnx":
+        raise ConfigError("--opset applies to the onnx format only")
+    if tuple(depth_net.size) != tuple(pose_net.size):
+        raise ConfigError(f"depth and pose networks were built for different sizes: {depth_net.size} vs {pose_net.size}")
+    out_dir = Path(out_dir)
+    if fmt == "onnx":
+        paths = export_onnx(depth_net, pose_net, out_dir, opset)
+        opset = _onnx_opset(paths["pose"])
+    else:
+        export_torchscript(depth_net, pose_net, out_dir)
+    manifest = build_manifest(fmt, depth_net, pose_net, train_camera, opset, source)
+    path = out_dir / MANIFEST
+    path.write_text(json.dumps(manifest, indent=2) + "\n")
+    return path
+
+
+def export_checkpoint(checkpoint, out_dir, fmt: str, opset: int | None = None) -> Path:
+    """Load an undeepvo checkpoint and :func:`export_networks` it. Returns the manifest path."""
+    from undeepvo.inference.engine import InferenceEngine
+
+    engine = InferenceEngine.from_checkpoint(checkpoint)
+    source = {"checkpoint": str(checkpoint), "step": engine.checkpoint_step, "width": engine.config["model"]["width"]}
+    return export_networks(engine.depth_net, engine.pose_net, out_dir, fmt, engine.train_camera, opset, source)
+
+
+def _onnx_opset(path: Path) -> int | None:
+    """The default-domain opset written into an ONNX file (the one torch chose if none was asked)."""
+    try:
+        import onnx
+    except ImportError:
+        return None
+    model = onnx.load(str(path), load_external_data=False)
+    return next((int(o.version) for o in model.opset_import if o.domain in ("", "ai.onnx")), None)
+
+
+# -- loading and running exports ----------------------------------------------------------------
+
+
+def read_manifest(export_dir) -> dict:
+    """Read and check ``export_dir/export.json``."""
+    path = Path(export_dir) / MANIFEST
+    if not path.is_file():
+        raise CheckpointError(f"{path}: export manifest not found (not an `undeepvo export` folder?)")
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise CheckpointError(f"{path}:{exc.lineno}: invalid JSON ({exc.msg})") from None
+    if manifest.get("format") != MANIFEST_FORMAT:
+        raise CheckpointError(f"{path}: not an undeepvo export manifest (no '{MANIFEST_FORMAT}' marker)")
+    return manifest
+
+
+class ExportedModels:
+    """Run exported networks on NumPy arrays, refusing wrong sizes with a clear error.
+
+    Shapes: :meth:`pose` ``((B, 3, H, W), (B, 3, H, W)) -> (B, 6)``; :meth:`depth`
+    ``(B, 3, H, W) -> (B, 1, H, W)`` metres; float32 in and out, ``(W, H) == size``.
+    """
+
+    backend = ""
+
+    def __init__(self, size, manifest: dict | None = None):
+        self.size = (int(size[0]), int(size[1]))
+        self.manifest = manifest or {}
+
+    def check_images(self, x, name: str) -> np.ndarray:
+        """``x`` as a contiguous float32 ``(B, 3, H, W)`` array; :class:`UndeepvoError` otherwise."""
+        x = np.ascontiguousarray(np.asarray(x, dtype=np.float32))
+        W, H = self.size
+        if x.ndim != 4 or x.shape[1] != 3 or x.shape[2:] != (H, W):
+            raise UndeepvoError(
+                f"exported {self.backend} model expects {name} of shape (B, 3, {H}, {W}) "
+                f"(W x H = {W}x{H}, the training size), got {tuple(x.shape)}"
+            )
+        return x
+
+    def pose(self, frame_k, frame_k1) -> np.ndarray:
+        a, b = self.check_images(frame_k, "frame_k"), self.check_images(frame_k1, "frame_k1")
+        if a.shape[0] != b.shape[0]:
+            raise UndeepvoError(f"pose needs as many frames k as k+1, got {a.shape[0]} and {b.shape[0]}")
+        return self._run_pose(a, b)
+
+    def depth(self, image) -> np.ndarray:
+        return self._run_depth(self.check_images(image, "image"))
+
+    def _run_pose(self, frame_k: np.ndarray, frame_k1: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def _run_depth(self, image: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+
+class OnnxModels(ExportedModels):
+    """Both ONNX networks under ONNX Runtime (CPU).
+
+    Args:
+        pose_path, depth_path: the ``.onnx`` files. size: ``(W, H)`` they were exported at.
+        threads: ORT intra-op threads (None: ORT's default, all cores).
+    """
+
+    backend = "onnx"
+
+    def __init__(self, pose_path, depth_path, size, threads: int | None = None, manifest: dict | None = None):
+        super().__init__(size, manifest)
+        ort = _import_onnxruntime()
+        options = ort.SessionOptions()
+        if threads:
+            options.intra_op_num_threads = int(threads)
+            options.inter_op_num_threads = 1
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        providers = ["CPUExecutionProvider"]
+        self.pose_session = ort.InferenceSession(str(pose_path), options, providers=providers)
+        self.depth_session = ort.InferenceSession(str(depth_path), options, providers=providers)
+
+    @classmethod
+    def from_dir(cls, export_dir, threads: int | None = None) -> "OnnxModels":
+        manifest = read_manifest(export_dir)
+        if manifest["backend"] != "onnx":
+            raise CheckpointError(f"{export_dir}: holds a {manifest['backend']} export, not onnx")
+        d = Path(export_dir)
+        size = (manifest["input"]["width"], manifest["input"]["height"])
+        return cls(d / manifest["files"]["pose"], d / manifest["files"]["depth"], size, threads, manifest)
+
+    def _run_pose(self, frame_k, frame_k1):
+        return self.pose_session.run(["pose"], {"frame_k": frame_k, "frame_k1": frame_k1})[0]
+
+    def _run_depth(self, image):
+        return self.depth_session.run(["depth"], {"image": image})[0]
+
+
+class TorchScriptModels(ExportedModels):
+    """Both TorchScript networks, run under ``torch.inference_mode`` on the CPU."""
+
+    backend = "torchscript"
+
+    def __init__(self, pose_path, depth_path, size, manifest: dict | None = None):
+        super().__init__(size, manifest)
+        self.pose_module = torch.jit.load(str(pose_path), map_location="cpu").eval()
+        self.depth_module = torch.jit.load(str(depth_path), map_location="cpu").eval()
+
+    @classmethod
+    def from_dir(cls, export_dir) -> "TorchScriptModels":
+        manifest = read_manifest(export_dir)
+        if manifest["backend"] != "torchscript":
+            raise CheckpointError(f"{export_dir}: holds a {manifest['backend']} export, not torchscript")
+        d = Path(export_dir)
+        size = (manifest["input"]["width"], manifest["input"]["height"])
+        return cls(d / manifest["files"]["pose"], d / manifest["files"]["depth"], size, manifest)
+
+    @torch.inference_mode()
+    def _run_pose(self, frame_k, frame_k1):
+        return self.pose_module(torch.from_numpy(frame_k), torch.from_numpy(frame_k1)).numpy()
+
+    @torch.inference_mode()
+    def _run_depth(self, image):
+        return self.depth_module(torch.from_numpy(image)).numpy()
+
+
+def load_exported(export_dir, threads: int | None = None) -> ExportedModels:
+    """Open an export folder with the runtime its manifest names."""
+    manifest = read_manifest(export_dir)
+    if manifest.get("backend") == "onnx":
+        return OnnxModels.from_dir(export_dir, threads)
+    if manifest.get("backend") == "torchscript":
+        return TorchScriptModels.from_dir(export_dir)
+    raise CheckpointError(f"{Path(export_dir) / MANIFEST}: unknown backend {manifest.get('backend')!r}")
+
+
+def _import_onnxruntime():
+    try:
+        import onnxruntime
+    except ImportError:
+        raise UndeepvoError(
+            "onnxruntime is not installed; it is an optional dependency: pip install 'undeepvo[export]'"
+        ) from None
+    return onnxruntime
+
+
+@torch.inference_mode()
+def compare_with_pytorch(models: ExportedModels, depth_net, pose_net, batch: int = 2, seed: int = 0) -> dict:
+    """Max absolute differences between an export and the PyTorch networks on random images.
+
+    Returns ``{"pose_max_abs_diff": float, "depth_max_abs_diff": float}`` (pose vector units and
+    metres), both networks evaluated in fp32 on ``batch`` random ``(3, H, W)`` images.
+    """
+    W, H = models.size
+    generator = torch.Generator().manual_seed(seed)
+    frame_k = torch.rand(batch, 3, H, W, generator=generator)
+    frame_k1 = torch.rand(batch, 3, H, W, generator=generator)
+    pose_ref = pose_net.eval()(frame_k, frame_k1)
+    depth_ref = depth_net.eval()(frame_k)[0]
+    pose_out = torch.from_numpy(np.asarray(models.pose(frame_k.numpy(), frame_k1.numpy())))
+    depth_out = torch.from_numpy(np.asarray(models.depth(frame_k.numpy())))
+    return {
+        "pose_max_abs_diff": float((pose_out - pose_ref).abs().max()),
+        "depth_max_abs_diff": float((depth_out - depth_ref).abs().max()),
+    }

@@ -1,0 +1,424 @@
+"""What ``undeepvo infer`` reads and writes: image sources, intrinsics, trajectory files.
+
+Sources (:func:`open_source`):
+
+* a KITTI odometry sequence folder (``sequences/NN``): images from ``image_<camera>/``,
+  intrinsics and extrinsics from ``calib.txt``, timestamps from ``times.txt``;
+* any folder of images (``.png``/``.jpg``, sorted by name; a ``times.txt`` beside them is used);
+* a video file, read with ``imageio`` (optional: ``pip install imageio[ffmpeg]``).
+
+Trajectory files: KITTI (12 numbers a line, via :func:`undeepvo.data.kitti.write_poses`) and
+TUM (``t tx ty tz qx qy qz qw``, the format of the TUM RGB-D benchmark and of ``evo``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from undeepvo.data.kitti import (
+    IMAGE_SUFFIXES,
+    image_size,
+    list_images,
+    read_calib,
+    read_image,
+    read_times,
+)
+from undeepvo.errors import ConfigError, DataError, where
+from undeepvo.geometry.camera import Camera
+
+KITTI_CAMERAS = (0, 1, 2, 3)
+DEFAULT_FPS = 10.0  # KITTI's frame rate; used for TUM timestamps when nothing better is known
+IMAGEIO_HINT = "pip install imageio[ffmpeg]"
+
+
+# ---------------------------------------------------------------------------------------------
+# Image sources
+# ---------------------------------------------------------------------------------------------
+
+
+def as_rgb(image: np.ndarray, name: str) -> np.ndarray:
+    """``(H, W)``, ``(H, W, 1)``, ``(H, W, 3)`` or ``(H, W, 4)`` uint8 -> ``(H, W, 3)`` uint8."""
+    image = np.asarray(image)
+    if image.dtype != np.uint8:
+        raise DataError(f"{name}: expected an 8-bit image, got dtype {image.dtype}")
+    if image.ndim == 2:
+        image = image[..., None]
+    if image.ndim != 3 or image.shape[2] not in (1, 3, 4):
+        raise DataError(f"{name}: expected an (H, W), (H, W, 3) or (H, W, 4) image, got shape {image.shape}")
+    if image.shape[2] == 1:
+        return np.repeat(image, 3, axis=2)
+    return np.ascontiguousarray(image[..., :3])
+
+
+def check_same_size(files: list[Path]) -> tuple[int, int]:
+    """``(width, height)`` shared by all ``files`` (read from headers only).
+
+    Raises:
+        DataError: naming the first file whose size differs from the first file's, and both sizes.
+    """
+    width, height = image_size(files[0])
+    for path in files[1:]:
+        size = image_size(path)
+        if size != (width, height):
+            raise DataError(
+                f"{path}: image size {size[0]}x{size[1]} differs from {files[0].name} ({width}x{height}); "
+                "all frames of a sequence must have the same size"
+            )
+    return width, height
+
+
+@dataclass
+class ImageSource:
+    """A sequence of frames with what is known about them.
+
+    Attributes:
+        path: what the user gave. kind: ``"kitti"``, ``"folder"`` or ``"video"``.
+        size: ``(width, height)`` of every frame. stems: one name per frame (output file stems).
+        times: ``(N,)`` seconds, or None. times_path: where they came from.
+        calib_path: the KITTI ``calib.txt`` of a sequence folder, or None.
+        fps: frame rate stored in a video, or None.
+    """
+
+    path: Path
+    kind: str
+    size: tuple[int, int]
+    stems: list[str]
+    times: np.ndarray | None = None
+    times_path: Path | None = None
+    calib_path: Path | None = None
+    fps: float | None = None
+    files: list[Path] | None = None
+
+    def __len__(self) -> int:
+        return len(self.stems)
+
+    def frames(self, limit: int | None = None) -> Iterator[tuple[str, np.ndarray]]:
+        """Yield ``(stem, image (H, W, 3) uint8)`` in order, at most ``limit`` of them."""
+        count = len(self) if limit is None else min(limit, len(self))
+        for stem, path in zip(self.stems[:count], self.files[:count]):
+            yield stem, self._checked(read_image(path), path)
+
+    def _checked(self, image: np.ndarray, name) -> np.ndarray:
+        image = as_rgb(image, str(name))
+        h, w = image.shape[:2]
+        if (w, h) != self.size:
+            raise DataError(f"{name}: image size {w}x{h} differs from the first frame's {self.size[0]}x{self.size[1]}")
+        return image
+
+
+class VideoSource(ImageSource):
+    """Frames of a video file, decoded with ``imageio`` (one pass; the frame count is read up front)."""
+
+    def __init__(self, path: Path):
+        iio = _import_imageio(path)
+        try:
+            meta = iio.immeta(path)
+            first = next(iter(iio.imiter(path)), None)
+        except Exception as exc:  # imageio raises plugin-specific errors for unreadable files
+            raise DataError(f"{path}: cannot read video frames ({type(exc).__name__}: {str(exc)[:200]})") from None
+        if first is None:
+            raise DataError(f"{path}: the video has no frames")
+        first = as_rgb(first, f"{path} frame 0")
+        count = _video_frame_count(iio, path, meta)
+        fps = meta.get("fps")
+        super().__init__(
+            path=path, kind="video", size=(first.shape[1], first.shape[0]),
+            stems=[f"{i:06d}" for i in range(count)], fps=float(fps) if fps else None,
+        )
+
+    def frames(self, limit: int | None = None) -> Iterator[tuple[str, np.ndarray]]:
+        iio = _import_imageio(self.path)
+        count = len(self) if limit is None else min(limit, len(self))
+        produced = 0
+        try:
+            for i, frame in enumerate(iio.imiter(self.path)):
+                if i >= count:
+                    break
+                yield self.stems[i], self._checked(frame, f"{self.path} frame {i}")
+                produced += 1
+        except DataError:
+            raise
+        except Exception as exc:
+            raise DataError(f"{self.path}: cannot decode frame {produced} ({type(exc).__name__}: {str(exc)[:200]})") from None
+
+
+def _import_imageio(path):
+    try:
+        import imageio.v3 as iio
+    except ImportError:
+        raise DataError(
+            f"{path}: reading video needs the optional package imageio ({IMAGEIO_HINT}); "
+            "or extract the frames to a folder of PNGs and pass the folder"
+        ) from None
+    return iio
+
+
+def _video_frame_count(iio, path, meta) -> int:
+    # Counting by decoding is exact for every container; metadata counts are often missing or
+    # rounded. Decoding twice costs time but keeps the progress bar and the stems honest.
+    try:
+        return sum(1 for _ in iio.imiter(path))
+    except Exception as exc:
+        raise DataError(f"{path}: cannot count video frames ({type(exc).__name__}: {str(exc)[:200]})") from None
+
+
+def open_source(path, camera_index: int = 2) -> ImageSource:
+    """Open a KITTI sequence folder, a folder of images, or a video file (see module docstring).
+
+    Args:
+        path: the sequence folder (holds ``image_<camera_index>/``), an image folder, or a video.
+        camera_index: which KITTI camera's images to read from a sequence folder.
+
+    Raises:
+        DataError: naming the path when it is missing, holds no images, or its frames differ in size.
+    """
+    path = Path(path)
+    if camera_index not in KITTI_CAMERAS:
+        raise ConfigError(f"--camera must be one of {KITTI_CAMERAS}, got {camera_index}")
+    if not path.exists():
+        raise DataError(f"{path}: not found (expected a KITTI sequence folder, a folder of images or a video file)")
+    if path.is_file():
+        if path.suffix.lower() in IMAGE_SUFFIXES:
+            raise DataError(f"{path}: a single image; odometry needs at least two frames (pass their folder)")
+        return VideoSource(path)
+    kitti_dirs = sorted(p.name for p in path.glob("image_[0-3]") if p.is_dir())
+    if kitti_dirs:
+        image_dir = path / f"image_{camera_index}"
+        if not image_dir.is_dir():
+            raise DataError(
+                f"{image_dir}: not found; this KITTI sequence has {', '.join(kitti_dirs)} "
+                f"(choose one with --camera)"
+            )
+        kind, calib_path = "kitti", path / "calib.txt"
+    else:
+        image_dir, kind, calib_path = path, "folder", None
+    files = list_images(image_dir)
+    stems = [p.stem for p in files]
+    if len(set(stems)) != len(stems):
+        duplicate = next(s for s in stems if stems.count(s) > 1)
+        raise DataError(f"{image_dir}: two images share the name {duplicate!r} (outputs are named by file stem)")
+    size = check_same_size(files)
+    times_path = path / "times.txt"
+    times = None
+    if times_path.is_file():
+        times = read_times(times_path)
+        if len(times) != len(files):
+            raise DataError(f"{times_path}: {len(times)} timestamps for {len(files)} images in {image_dir}")
+    return ImageSource(
+        path=path, kind=kind, size=size, stems=stems, files=files,
+        times=times, times_path=times_path if times is not None else None,
+        calib_path=calib_path if calib_path is not None and calib_path.is_file() else None,
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Intrinsics and the camera's place in the KITTI rig
+# ---------------------------------------------------------------------------------------------
+
+
+def parse_intrinsics(text: str, width: int, height: int) -> Camera:
+    """``"fx,fy,cx,cy"`` (pixels, at the images' own size) -> :class:`Camera` of ``width x height``.
+
+    Raises:
+        ConfigError: naming ``--intrinsics`` unless the text is 4 numbers with positive fx, fy.
+    """
+    parts = [p for p in str(text).replace(" ", ",").split(",") if p]
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        values = []
+    if len(values) != 4 or not all(np.isfinite(values)) or values[0] <= 0 or values[1] <= 0:
+        raise ConfigError(
+            f"--intrinsics must be 4 numbers fx,fy,cx,cy in pixels with fx, fy > 0 "
+            f"(e.g. 718.856,718.856,607.19,185.22), got {text!r}"
+        )
+    return Camera(values[0], values[1], values[2], values[3], int(width), int(height))
+
+
+@dataclass(frozen=True)
+class CameraSetup:
+    """Intrinsics of the frames, and where the camera sits in a KITTI rig when a calib says so.
+
+    Attributes:
+        camera: intrinsics at the frames' size.
+        intrinsics_from: where they came from (for infer.json).
+        T_cam0_camera: ``(4, 4)`` pose of this camera in cam0's frame (rectified rig: an x shift),
+            or None when no calib is known; then trajectories stay in the camera's own frame.
+        calib_path: the calib.txt used, or None.
+    """
+
+    camera: Camera
+    intrinsics_from: str
+    T_cam0_camera: np.ndarray | None = None
+    calib_path: Path | None = None
+
+
+def resolve_camera(source: ImageSource, camera=None, calib=None, camera_index: int = 2) -> CameraSetup:
+    """Intrinsics for ``source``: ``camera`` (a :class:`Camera`, ``"fx,fy,cx,cy"`` or 4 numbers),
+    else ``calib`` (a KITTI calib.txt, row ``P<camera_index>``), else the sequence's own calib.txt.
+
+    A :class:`Camera` for another image size is resized to the frames' size. Extrinsics
+    (``T_cam0_camera``) come from whichever calib is known, even when ``camera`` gives the intrinsics.
+
+    Raises:
+        ConfigError: both ``camera`` and ``calib`` given, malformed ``--intrinsics``, or no intrinsics.
+        DataError: a malformed calib file (named with its line).
+    """
+    if camera is not None and calib is not None:
+        raise ConfigError("give either --intrinsics or --calib, not both")
+    width, height = source.size
+    calib_path = Path(calib) if calib is not None else source.calib_path
+    if calib is not None and not calib_path.is_file():
+        raise DataError(f"{calib_path}: calib file not found (--calib)")
+    kitti_calib = read_calib(calib_path) if calib_path is not None else None
+    T_cam0_camera = None
+    if kitti_calib is not None:
+        T_cam0_camera = np.eye(4)
+        T_cam0_camera[:3, 3] = kitti_calib.center(camera_index)
+    if camera is not None:
+        if isinstance(camera, Camera):
+            cam = camera if (camera.width, camera.height) == (width, height) else camera.resized(width, height)
+            origin = "camera argument"
+        else:
+            text = camera if isinstance(camera, str) else ",".join(str(v) for v in camera)
+            cam = parse_intrinsics(text, width, height)
+            origin = "--intrinsics"
+        return CameraSetup(cam, origin, T_cam0_camera, calib_path)
+    if kitti_calib is None:
+        raise ConfigError(
+            f"{source.path}: no intrinsics: pass --intrinsics fx,fy,cx,cy (pixels at the images' size) "
+            f"or --calib FILE (KITTI calib.txt); a KITTI sequence folder uses its calib.txt"
+        )
+    cam = kitti_calib.camera(camera_index, width, height)
+    return CameraSetup(cam, f"{calib_path} P{camera_index}", T_cam0_camera, calib_path)
+
+
+def camera_to_cam0(poses: np.ndarray, T_cam0_camera: np.ndarray) -> np.ndarray:
+    """Trajectory of camera ``c`` -> trajectory of cam0, both relative to their own frame 0.
+
+    ``T_w_cam0 = T_cam0_c @ T_w_c @ T_c_cam0``: what KITTI's ``poses/NN.txt`` hold.
+
+    Args:
+        poses: ``(N, 4, 4)`` ``T_w_c`` with ``T_w_0 = I``. T_cam0_camera: ``(4, 4)``.
+
+    Returns:
+        ``(N, 4, 4)`` float64.
+    """
+    poses = np.asarray(poses, dtype=np.float64)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4):
+        raise ValueError(f"poses must be (N, 4, 4), got {poses.shape}")
+    return T_cam0_camera @ poses @ np.linalg.inv(T_cam0_camera)
+
+
+# ---------------------------------------------------------------------------------------------
+# Timestamps and TUM trajectories
+# ---------------------------------------------------------------------------------------------
+
+
+def frame_times(source: ImageSource, count: int, fps: float | None = None) -> tuple[np.ndarray, str]:
+    """``(count,)`` timestamps in seconds and where they came from.
+
+    Order: an explicit ``fps`` (``--fps``), the source's ``times.txt``, a video's own frame rate,
+    then KITTI's 10 Hz.
+    """
+    if fps is not None:
+        if not fps > 0:
+            raise ConfigError(f"--fps must be > 0, got {fps}")
+        return np.arange(count) / float(fps), f"frame index / {fps:g} Hz (--fps)"
+    if source.times is not None:
+        return source.times[:count].astype(np.float64), str(source.times_path)
+    rate = source.fps or DEFAULT_FPS
+    origin = "the video's frame rate" if source.fps else "default"
+    return np.arange(count) / rate, f"frame index / {rate:g} Hz ({origin})"
+
+
+def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
+    """Unit quaternions ``(N, 4)`` as ``(qx, qy, qz, qw)`` with ``qw >= 0`` from rotations ``(N, 3, 3)``.
+
+    Shepperd's method: take the square root of the largest of the four diagonal combinations,
+    so no division is by a small number, whatever the angle.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    if R.ndim != 3 or R.shape[1:] != (3, 3):
+        raise ValueError(f"R must be (N, 3, 3), got {R.shape}")
+    m00, m11, m22 = R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]
+    candidates = np.stack([m00 + m11 + m22, m00 - m11 - m22, -m00 + m11 - m22, -m00 - m11 + m22], 1)
+    best = candidates.argmax(1)
+    q = np.empty((len(R), 4))  # (w, x, y, z) while computing
+    for case in range(4):
+        sel = best == case
+        if not sel.any():
+            continue
+        r = R[sel]
+        s = 2.0 * np.sqrt(np.maximum(1.0 + candidates[sel, case], 1e-300))  # = 4 * |largest component|
+        d21, d02, d10 = r[:, 2, 1] - r[:, 1, 2], r[:, 0, 2] - r[:, 2, 0], r[:, 1, 0] - r[:, 0, 1]
+        a01, a02, a12 = r[:, 0, 1] + r[:, 1, 0], r[:, 0, 2] + r[:, 2, 0], r[:, 1, 2] + r[:, 2, 1]
+        if case == 0:
+            q[sel] = np.stack([s / 4, d21 / s, d02 / s, d10 / s], 1)
+        elif case == 1:
+            q[sel] = np.stack([d21 / s, s / 4, a01 / s, a02 / s], 1)
+        elif case == 2:
+            q[sel] = np.stack([d02 / s, a01 / s, s / 4, a12 / s], 1)
+        else:
+            q[sel] = np.stack([d10 / s, a02 / s, a12 / s, s / 4], 1)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q[q[:, 0] < 0] *= -1.0  # q and -q are the same rotation; pick one
+    return q[:, [1, 2, 3, 0]]
+
+
+def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
+    """Rotations ``(N, 3, 3)`` from quaternions ``(N, 4)`` ``(qx, qy, qz, qw)`` (normalised first)."""
+    q = np.asarray(q, dtype=np.float64)
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    x, y, z, w = q.T
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], 1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], 1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], 1),
+        ],
+        1,
+    )
+
+
+def write_tum(path, times: np.ndarray, poses: np.ndarray) -> Path:
+    """Write ``t tx ty tz qx qy qz qw`` per frame. ``times (N,)`` seconds, ``poses (N, 4, 4)`` ``T_w_k``."""
+    times = np.asarray(times, dtype=np.float64)
+    poses = np.asarray(poses, dtype=np.float64)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4) or times.shape != (len(poses),):
+        raise ValueError(f"need times (N,) and poses (N, 4, 4), got {times.shape} and {poses.shape}")
+    q = rotation_to_quaternion(poses[:, :3, :3])
+    rows = np.concatenate([times[:, None], poses[:, :3, 3], q], 1)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("".join(f"{r[0]:.6f} " + " ".join(f"{v:.9e}" for v in r[1:]) + "\n" for r in rows))
+    return path
+
+
+def read_tum(path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a TUM trajectory: ``(times (N,), poses (N, 4, 4))``; lines starting with ``#`` are skipped."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: file not found")
+    rows = []
+    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        try:
+            values = [float(v) for v in line.split()]
+        except ValueError as exc:
+            raise DataError(f"{where(path, lineno)}: not a list of numbers ({exc})") from None
+        if len(values) != 8:
+            raise DataError(f"{where(path, lineno)}: expected 8 numbers (t tx ty tz qx qy qz qw), found {len(values)}")
+        rows.append(values)
+    if not rows:
+        raise DataError(f"{path}: no poses")
+    rows = np.array(rows)
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    poses[:, :3, 3] = rows[:, 1:4]
+    poses[:, :3, :3] = quaternion_to_rotation(rows[:, 4:8])
+    return rows[:, 0], poses
