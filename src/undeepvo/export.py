@@ -25,6 +25,7 @@ The ONNX graph's fixed H/W makes ONNX Runtime itself refuse other sizes, less re
 
 from __future__ import annotations
 
+import contextlib
 import json
 import warnings
 from pathlib import Path
@@ -113,13 +114,20 @@ def _example_inputs(size, batch: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.rand(batch, 3, H, W, generator=generator), torch.rand(batch, 3, H, W, generator=generator)
 
 
-def _quiet_trace():
-    """Silence the TracerWarnings of ``check_input``: the size checks it makes are constant in
-    the traced graph on purpose (H and W are fixed; the guards above re-check them)."""
-    ctx = warnings.catch_warnings()
-    ctx.__enter__()
-    warnings.simplefilter("ignore", torch.jit.TracerWarning)
-    return ctx
+@contextlib.contextmanager
+def _quiet_export():
+    """Silence the warnings that exporting always gives, so real ones stay visible:
+
+    * TracerWarnings from ``check_input``: its size checks become constants in the traced graph,
+      on purpose (H and W are fixed; the scripted guards and :class:`ExportedModels` re-check);
+    * DeprecationWarnings of TorchScript and of the TorchScript-based ONNX exporter (torch >= 2.9):
+      both still work in the supported torch range, and TorchScript is the format libtorch (C++)
+      loads without Python.
+    """
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        warnings.simplefilter("ignore", DeprecationWarning)
+        yield
 
 
 # -- export -------------------------------------------------------------------------------------
@@ -145,18 +153,28 @@ def export_onnx(depth_net: nn.Module, pose_net: nn.Module, out_dir, opset: int |
         (FinestDepth(depth_net), (frame_k,), paths["depth"], ["image"], ["depth"]),
     )
     for module, args, path, inputs, outputs in jobs:
-        ctx = _quiet_trace()
         try:
-            torch.onnx.export(
-                module.eval(), args, str(path), dynamo=False, opset_version=opset,
-                input_names=inputs, output_names=outputs, dynamic_axes={name: batch for name in inputs + outputs},
-            )
-        except (ValueError, torch.onnx.errors.OnnxExporterError) as exc:
-            # Typically an opset this torch cannot write; the user can pick another.
-            raise ConfigError(f"ONNX export of {path.name} failed (opset {opset}): {str(exc).splitlines()[0][:300]}") from None
-        finally:
-            ctx.__exit__(None, None, None)
+            with _quiet_export():
+                torch.onnx.export(
+                    module.eval(), args, str(path), dynamo=False, opset_version=opset,
+                    input_names=inputs, output_names=outputs, dynamic_axes={name: batch for name in inputs + outputs},
+                )
+        except RuntimeError as exc:
+            if "opset" not in str(exc).lower():
+                raise
+            # An opset this torch cannot write (e.g. "Unsupported onnx_opset_version: 25").
+            raise ConfigError(f"ONNX export of {path.name} failed: {str(exc).splitlines()[0][:300]}") from None
     return paths
+
+
+def supported_opsets() -> range:
+    """ONNX opsets the TorchScript-based exporter of the installed torch can write."""
+    try:
+        from torch.onnx import _constants  # private, but the only place torch states the range
+
+        return range(_constants.ONNX_MIN_OPSET, _constants.ONNX_TORCHSCRIPT_EXPORTER_MAX_OPSET + 1)
+    except (ImportError, AttributeError):
+        return range(7, 21)  # what torch 2.13 states
 
 
 def export_torchscript(depth_net: nn.Module, pose_net: nn.Module, out_dir) -> dict[str, Path]:
@@ -170,15 +188,13 @@ def export_torchscript(depth_net: nn.Module, pose_net: nn.Module, out_dir) -> di
     out_dir.mkdir(parents=True, exist_ok=True)
     W, H = tuple(depth_net.size)
     frame_k, frame_k1 = _example_inputs((W, H))
-    ctx = _quiet_trace()
-    try:
+    with _quiet_export():
         pose_traced = torch.jit.trace(pose_net.eval(), (frame_k, frame_k1))
         depth_traced = torch.jit.trace(FinestDepth(depth_net).eval(), (frame_k,))
-    finally:
-        ctx.__exit__(None, None, None)
     paths = {"pose": out_dir / "pose.pt", "depth": out_dir / "depth.pt"}
-    torch.jit.script(SizeCheckedPose(pose_traced, W, H)).save(str(paths["pose"]))
-    torch.jit.script(SizeCheckedDepth(depth_traced, W, H)).save(str(paths["depth"]))
+    with _quiet_export():
+        torch.jit.script(SizeCheckedPose(pose_traced, W, H)).save(str(paths["pose"]))
+        torch.jit.script(SizeCheckedDepth(depth_traced, W, H)).save(str(paths["depth"]))
     return paths
 
 
@@ -223,6 +239,9 @@ def export_networks(depth_net, pose_net, out_dir, fmt: str, train_camera: Camera
         raise ConfigError(f"unknown export format {fmt!r} (choose from {', '.join(FORMATS)})")
     if opset is not None and fmt != "onnx":
         raise ConfigError("--opset applies to the onnx format only")
+    if opset is not None and opset not in supported_opsets():
+        known = supported_opsets()
+        raise ConfigError(f"--opset {opset} is not supported by this torch's ONNX exporter (use {known.start}..{known.stop - 1})")
     if tuple(depth_net.size) != tuple(pose_net.size):
         raise ConfigError(f"depth and pose networks were built for different sizes: {depth_net.size} vs {pose_net.size}")
     out_dir = Path(out_dir)
@@ -237,13 +256,21 @@ def export_networks(depth_net, pose_net, out_dir, fmt: str, train_camera: Camera
     return path
 
 
-def export_checkpoint(checkpoint, out_dir, fmt: str, opset: int | None = None) -> Path:
-    """Load an undeepvo checkpoint and :func:`export_networks` it. Returns the manifest path."""
+def export_checkpoint(checkpoint, out_dir, fmt: str, opset: int | None = None, verify: bool = True) -> dict:
+    """Load an undeepvo checkpoint, :func:`export_networks` it and, with ``verify``, run the
+    written files against PyTorch (:func:`compare_with_pytorch`), storing the differences in the
+    manifest under ``"check"``. Returns the manifest as written to ``out_dir/export.json``.
+    """
     from undeepvo.inference.engine import InferenceEngine
 
     engine = InferenceEngine.from_checkpoint(checkpoint)
     source = {"checkpoint": str(checkpoint), "step": engine.checkpoint_step, "width": engine.config["model"]["width"]}
-    return export_networks(engine.depth_net, engine.pose_net, out_dir, fmt, engine.train_camera, opset, source)
+    path = export_networks(engine.depth_net, engine.pose_net, out_dir, fmt, engine.train_camera, opset, source)
+    manifest = json.loads(path.read_text())
+    if verify:
+        manifest["check"] = compare_with_pytorch(load_exported(out_dir), engine.depth_net, engine.pose_net)
+        path.write_text(json.dumps(manifest, indent=2) + "\n")
+    return manifest
 
 
 def _onnx_opset(path: Path) -> int | None:
@@ -358,8 +385,9 @@ class TorchScriptModels(ExportedModels):
 
     def __init__(self, pose_path, depth_path, size, manifest: dict | None = None):
         super().__init__(size, manifest)
-        self.pose_module = torch.jit.load(str(pose_path), map_location="cpu").eval()
-        self.depth_module = torch.jit.load(str(depth_path), map_location="cpu").eval()
+        with _quiet_export():
+            self.pose_module = torch.jit.load(str(pose_path), map_location="cpu").eval()
+            self.depth_module = torch.jit.load(str(depth_path), map_location="cpu").eval()
 
     @classmethod
     def from_dir(cls, export_dir) -> "TorchScriptModels":

@@ -45,7 +45,13 @@ def add_parser(subparsers) -> None:
         description="Depth evaluation with monodepth's conventions (GT in (1e-3, 80] m, predictions clipped).",
     )
     depth.add_argument("--gt", required=True, help="folder of 16-bit KITTI depth PNGs (or .npy), or an .npz")
-    depth.add_argument("--pred", required=True, help="folder of .npy depth maps in metres (or PNGs), or an .npz")
+    source = depth.add_mutually_exclusive_group(required=True)
+    source.add_argument("--pred", help="folder of .npy depth maps in metres (or PNGs), or an .npz")
+    source.add_argument("--checkpoint", help="compute predictions from this checkpoint instead of reading --pred")
+    depth.add_argument("--images", help="with --checkpoint: the images to predict from (default: image_N beside "
+                       "a KITTI depth_N folder given as --gt)")
+    depth.add_argument("--calib", help="with --checkpoint: KITTI calib.txt for the intrinsics (default: the "
+                       "sequence's calib.txt beside --gt)")
     depth.add_argument("--median-scaling", action="store_true",
                        help="scale each prediction by median(gt)/median(pred) (off: depth is metric)")
     depth.add_argument("--crop", choices=("garg", "eigen"), default=None, help="evaluate inside this crop only")
@@ -97,14 +103,55 @@ def run_depth(args) -> int:
 
     if not 0 < args.min_depth < args.max_depth:
         raise ConfigError(f"need 0 < --min-depth < --max-depth, got {args.min_depth} and {args.max_depth}")
-    result = evaluate_depth_files(
-        args.gt, args.pred, resize_pred=args.resize_pred, min_depth=args.min_depth,
-        max_depth=args.max_depth, crop=args.crop, median_scaling=args.median_scaling,
-    )
+    options = dict(min_depth=args.min_depth, max_depth=args.max_depth, crop=args.crop, median_scaling=args.median_scaling)
+    if args.checkpoint:
+        result = _evaluate_checkpoint(args, options)
+    else:
+        result = evaluate_depth_files(args.gt, args.pred, resize_pred=args.resize_pred, **options)
     print(format_depth_table(result))
-    if result["unused_predictions"]:
+    if result.get("unused_predictions"):
         print(f"note: {result['unused_predictions']} predictions have no GT frame and were ignored")
     if args.json:
         write_json(args.json, result)
         print(f"wrote {args.json}")
     return 0
+
+
+def _evaluate_checkpoint(args, options: dict) -> dict:
+    """Predict depth for every GT frame with a checkpoint and score it at GT size.
+
+    Images and intrinsics default to the KITTI layout around ``--gt``: ``sequences/NN/depth_2``
+    pairs with ``sequences/NN/image_2`` and ``sequences/NN/calib.txt`` (P2).
+    """
+    from pathlib import Path
+
+    from undeepvo.data.kitti import read_calib, read_image
+    from undeepvo.errors import ConfigError, DataError
+    from undeepvo.evaluation.depth import evaluate_depth_arrays, load_depth_frames, resize_bilinear
+    from undeepvo.inference.engine import InferenceEngine, images_to_tensor
+
+    gt_dir = Path(args.gt)
+    cam_index = gt_dir.name.split("_")[-1] if gt_dir.name.startswith("depth_") else "2"
+    images_dir = Path(args.images) if args.images else gt_dir.parent / f"image_{cam_index}"
+    calib_path = Path(args.calib) if args.calib else gt_dir.parent / "calib.txt"
+    if not images_dir.is_dir():
+        raise ConfigError(f"{images_dir}: image folder not found (give --images)")
+    if not calib_path.is_file():
+        raise ConfigError(f"{calib_path}: calib file not found (give --calib)")
+    gt_frames = load_depth_frames(gt_dir)
+    engine = InferenceEngine.from_checkpoint(args.checkpoint)
+    calib = read_calib(calib_path)
+    gts, preds = [], []
+    for i, name in enumerate(gt_frames.names):
+        matches = sorted(images_dir.glob(f"{name}.*"))
+        if not matches:
+            raise DataError(f"{images_dir}: no image for GT frame {name}")
+        image = read_image(matches[0])
+        camera = calib.camera(int(cam_index), image.shape[1], image.shape[0])
+        depth = engine.depth(images_to_tensor([image], engine.size), camera)[0, 0].cpu().numpy()
+        gt = gt_frames[i]
+        gts.append(gt)
+        preds.append(resize_bilinear(depth, *gt.shape))
+    result = evaluate_depth_arrays(gts, preds, names=gt_frames.names, **options)
+    result["predictions"] = f"computed from {args.checkpoint} (step {engine.checkpoint_step})"
+    return result

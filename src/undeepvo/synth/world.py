@@ -125,7 +125,7 @@ class Sky:
     cloud_scale: float  # cloud features per unit of the tangent-plane coordinate
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # identity semantics: hashable, so renderers can cache per world
 class World:
     """A complete static scene: street grid, objects, fixed lighting and sky.
 

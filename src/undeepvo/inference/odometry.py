@@ -1,0 +1,372 @@
+"""Monocular visual odometry and depth at test time, as in UnDeepVO (Sec. III-C).
+
+At test time only the left camera is used: the pose network sees consecutive frames ``(k, k+1)``
+and predicts ``T_k_k1``; chaining gives the trajectory ``T_w_k = T_w_(k-1) @ T_(k-1)_k`` with
+``T_w_0 = I``. The depth network maps each frame to metric depth. Both outputs are in metres
+because training used a stereo pair with a known baseline; :class:`InferenceEngine` rescales them
+for the focal length of the camera at hand (that is why intrinsics are required).
+
+Two ways in, with the same arithmetic (:func:`infer_frames`):
+
+* :class:`Odometry` -- streaming, one frame per :meth:`Odometry.step`, for live use;
+* :func:`run_sequence` -- a whole sequence in batches, written to disk (what ``undeepvo infer`` runs).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from undeepvo import __version__
+from undeepvo.data.kitti import write_image, write_poses
+from undeepvo.errors import ConfigError, DataError
+from undeepvo.geometry.camera import Camera
+from undeepvo.inference.engine import InferenceEngine, chain_poses, images_to_tensor
+from undeepvo.inference.io import (
+    ImageSource,
+    camera_to_cam0,
+    frame_times,
+    open_source,
+    resolve_camera,
+    write_tum,
+)
+
+DEPTH_SIZES = ("input", "network")
+OUTPUT_NAMES = ("poses.txt", "poses_tum.txt", "trajectory.png", "infer.json", "depth", "depth_png")
+
+
+def load_engine(engine_or_checkpoint, device=None, precision: str = "fp32") -> InferenceEngine:
+    """An :class:`InferenceEngine` as given, or loaded from a checkpoint path (checked, see
+    :func:`undeepvo.training.checkpoint.load_checkpoint`) onto ``device`` (None: cuda when available)."""
+    if isinstance(engine_or_checkpoint, InferenceEngine):
+        return engine_or_checkpoint
+    if device is None:
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    if str(device).startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"--device {device}: CUDA is not available on this machine (use --device cpu)")
+    if precision not in ("fp32", "bf16"):
+        raise ConfigError(f"--precision must be fp32 or bf16, got {precision!r}")
+    return InferenceEngine.from_checkpoint(engine_or_checkpoint, device=device, precision=precision)
+
+
+def infer_frames(
+    engine: InferenceEngine,
+    frames: torch.Tensor,
+    previous: torch.Tensor | None,
+    camera: Camera,
+    with_depth: bool = True,
+    depth_size: tuple[int, int] | None = None,
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """Relative poses and depth for a run of consecutive frames.
+
+    Args:
+        frames: ``(n, 3, h, w)`` in [0, 1] at the network size (see :func:`images_to_tensor`).
+        previous: ``(1, 3, h, w)``, the frame just before ``frames[0]``, or None at the start.
+        camera: intrinsics of the original images (for the focal-length normalisation).
+        depth_size: ``(W, H)`` to resize depth to (bilinear, half-pixel centres); None keeps the network size.
+
+    Returns:
+        ``relative``: ``T_(k-1)_k`` ``(m, 4, 4)`` float64 for each consecutive pair, ``m = n`` with a
+        ``previous`` frame and ``n - 1`` without. ``depth``: ``(n, H, W)`` float32 metres, or None.
+    """
+    if frames.ndim != 4 or frames.shape[1] != 3:
+        raise ValueError(f"frames must be (n, 3, h, w), got {tuple(frames.shape)}")
+    sequence = frames if previous is None else torch.cat([previous, frames], 0)
+    if len(sequence) >= 2:
+        relative = engine.relative_poses(sequence[:-1], sequence[1:], camera)
+    else:
+        relative = np.zeros((0, 4, 4))
+    depth = None
+    if with_depth:
+        d = engine.depth(frames, camera)
+        if depth_size is not None and tuple(d.shape[-2:]) != (depth_size[1], depth_size[0]):
+            # Plain bilinear, like monodepth's resize to GT size: depth maps are not antialiased.
+            d = F.interpolate(d, size=(depth_size[1], depth_size[0]), mode="bilinear", align_corners=False)
+        depth = d[:, 0].float().cpu().numpy()
+    return relative, depth
+
+
+class Odometry:
+    """Streaming monocular VO: feed frames one at a time.
+
+    Args:
+        engine_or_checkpoint: an :class:`InferenceEngine` or a checkpoint path.
+        camera: intrinsics of the frames that will be fed, at their own size.
+        device, precision: used when loading a checkpoint (device None: cuda when available).
+
+    Example::
+
+        vo = Odometry("run/checkpoints/last.pt", Camera(718.9, 718.9, 607.2, 185.2, 1241, 376))
+        for image in frames:                  # (H, W, 3) uint8
+            T_w_k, depth = vo.step(image)     # (4, 4) float64, (h_net, w_net) float32 metres
+    """
+
+    def __init__(self, engine_or_checkpoint, camera: Camera, device=None, precision: str = "fp32"):
+        if not isinstance(camera, Camera):
+            raise TypeError(f"camera must be a Camera, got {type(camera).__name__}")
+        self.engine = load_engine(engine_or_checkpoint, device, precision)
+        self.camera = camera
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the previous frame and the trajectory; the next frame becomes ``T_w_0 = I``."""
+        self._previous: torch.Tensor | None = None
+        self._poses: list[np.ndarray] = []
+
+    @property
+    def trajectory(self) -> list[np.ndarray]:
+        """``T_w_k`` ``(4, 4)`` float64 for every frame stepped so far (a copy)."""
+        return [p.copy() for p in self._poses]
+
+    def step(self, image: np.ndarray, with_depth: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+        """Add one frame ``(H, W, 3)`` (or ``(H, W)``) uint8 of the camera's size.
+
+        Returns:
+            ``T_w_k`` ``(4, 4)`` float64 (identity for the first frame) and depth
+            ``(h_net, w_net)`` float32 metres (None with ``with_depth=False``).
+        """
+        image = np.asarray(image)
+        if image.dtype != np.uint8 or image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] != 3):
+            raise ValueError(f"image must be (H, W, 3) or (H, W) uint8, got {image.shape} {image.dtype}")
+        h, w = image.shape[:2]
+        if (w, h) != (self.camera.width, self.camera.height):
+            raise DataError(
+                f"frame {len(self._poses)}: size {w}x{h} differs from the camera's "
+                f"{self.camera.width}x{self.camera.height} (intrinsics are for that size)"
+            )
+        frame = images_to_tensor([image], self.engine.size)
+        relative, depth = infer_frames(self.engine, frame, self._previous, self.camera, with_depth)
+        pose = np.eye(4) if not self._poses else self._poses[-1] @ relative[0]
+        self._poses.append(pose)
+        self._previous = frame
+        return pose.copy(), (depth[0] if depth is not None else None)
+
+
+# ---------------------------------------------------------------------------------------------
+# A whole sequence to disk
+# ---------------------------------------------------------------------------------------------
+
+
+def prepare_output_dir(out_dir) -> Path:
+    """Create ``out_dir``; clear the per-frame maps of an earlier ``infer`` run there.
+
+    Stale depth maps from a longer earlier run would otherwise be scored by ``eval depth`` along
+    with the new ones, so they are removed -- but only in a folder that ``infer.json`` marks as
+    ours. A folder holding our output names without it is refused rather than overwritten.
+    """
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise DataError(f"{out}: --out exists and is not a folder")
+    ours = (out / "infer.json").is_file()
+    if not ours:
+        clashes = [name for name in OUTPUT_NAMES if (out / name).exists()]
+        if clashes:
+            raise DataError(
+                f"{out}: --out already holds {', '.join(clashes)} but no infer.json (not an earlier "
+                "`undeepvo infer` output); choose an empty or new folder"
+            )
+    for sub, suffix in (("depth", ".npy"), ("depth_png", ".png")):
+        folder = out / sub
+        if ours and folder.is_dir():
+            for f in folder.iterdir():
+                if f.is_file() and f.suffix == suffix:
+                    f.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def _chunks(source: ImageSource, count: int, batch: int, size):
+    """Yield ``(stems, tensor (n, 3, h, w))`` of up to ``batch`` frames."""
+    stems, images = [], []
+    for stem, image in source.frames(count):
+        stems.append(stem)
+        images.append(image)
+        if len(images) == batch:
+            yield stems, images_to_tensor(images, size)
+            stems, images = [], []
+    if images:
+        yield stems, images_to_tensor(images, size)
+
+
+def _prefetched(iterator):
+    """Iterate ``iterator`` one item ahead in a worker thread: PNG decoding and resizing overlap
+    the networks (both release the GIL)."""
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        pending = pool.submit(next, iterator, None)
+        while True:
+            item = pending.result()
+            if item is None:
+                return
+            pending = pool.submit(next, iterator, None)
+            yield item
+
+
+def _write_depth_frame(depth_dir: Path, png_dir: Path, stem: str, depth: np.ndarray) -> None:
+    from undeepvo.utils.visualize import depth_to_png_array
+
+    np.save(depth_dir / f"{stem}.npy", depth.astype(np.float32, copy=False))
+    write_image(png_dir / f"{stem}.png", depth_to_png_array(depth))
+
+
+def _ground_truth_path(source: ImageSource) -> Path | None:
+    """``root/poses/NN.txt`` beside a KITTI sequence ``root/sequences/NN``, if present."""
+    if source.kind != "kitti":
+        return None
+    candidate = source.path.resolve().parent.parent / "poses" / f"{source.path.resolve().name}.txt"
+    return candidate if candidate.is_file() else None
+
+
+def _camera_dict(cam: Camera) -> dict:
+    return {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy, "width": cam.width, "height": cam.height}
+
+
+def run_sequence(
+    source,
+    checkpoint_or_engine,
+    out_dir,
+    camera=None,
+    *,
+    calib=None,
+    camera_index: int = 2,
+    batch: int = 8,
+    device=None,
+    precision: str = "fp32",
+    depth: bool = True,
+    depth_size: str = "input",
+    max_frames: int | None = None,
+    fps: float | None = None,
+    plot: bool = True,
+    progress: bool = True,
+) -> dict:
+    """Odometry and depth over a whole sequence, written to ``out_dir``.
+
+    Args:
+        source: a KITTI sequence folder, a folder of images, a video file, or an :class:`ImageSource`.
+        checkpoint_or_engine: checkpoint path or :class:`InferenceEngine` (then ``device`` and
+            ``precision`` are the engine's own). device: None picks cuda when available.
+        camera: intrinsics at the images' size (:class:`Camera`, ``"fx,fy,cx,cy"`` or 4 numbers);
+            None: from ``calib`` or the sequence's ``calib.txt``.
+        calib: a KITTI calib.txt; ``camera_index`` picks its ``P`` row and the camera of a sequence folder.
+        batch: frames per network call. depth: write depth maps. depth_size: ``"input"`` (the
+            images' size, so ``eval depth`` compares against GT directly) or ``"network"``.
+        max_frames: use only the first frames. fps: timestamps for TUM output (see :func:`frame_times`).
+
+    Writes (in ``out_dir``): ``poses.txt`` (KITTI, 12 numbers a line; in cam0's convention when a
+    calib is known, like ``poses/NN.txt``), ``poses_tum.txt`` (same poses, ``t tx ty tz qx qy qz qw``),
+    ``depth/<stem>.npy`` (float32 metres), ``depth_png/<stem>.png``, ``trajectory.png``, ``infer.json``.
+
+    Returns:
+        The metadata written to ``infer.json``: frames, intrinsics, focal scale, ``pose_frame``
+        (``"cam0"`` or ``"camera"``: the input camera's own frame), timing (``frames_per_s``
+        end to end, ``network_frames_per_s``), ``path_length_m`` and ``paths`` (name -> file).
+    """
+    if batch < 1:
+        raise ConfigError(f"--batch must be >= 1, got {batch}")
+    if depth_size not in DEPTH_SIZES:
+        raise ConfigError(f"--depth-size must be one of {DEPTH_SIZES}, got {depth_size!r}")
+    if max_frames is not None and max_frames < 2:
+        raise ConfigError(f"--max-frames must be >= 2 (odometry needs two frames), got {max_frames}")
+    source = source if isinstance(source, ImageSource) else open_source(source, camera_index)
+    count = len(source) if max_frames is None else min(len(source), max_frames)
+    if count < 2:
+        raise DataError(f"{source.path}: {len(source)} frame(s); odometry needs at least two images")
+    setup = resolve_camera(source, camera, calib, camera_index)
+    times, times_from = frame_times(source, count, fps)
+    engine = load_engine(checkpoint_or_engine, device, precision)
+    out = prepare_output_dir(out_dir)
+    # Mark the folder as ours at once, so a run that fails half-way can be rerun into it.
+    (out / "infer.json").write_text(json.dumps({"status": "running", "source": str(source.path)}) + "\n")
+    depth_dir, png_dir = out / "depth", out / "depth_png"
+    if depth:
+        depth_dir.mkdir(exist_ok=True)
+        png_dir.mkdir(exist_ok=True)
+    write_size = source.size if depth_size == "input" else None
+
+    from undeepvo.utils.progress import Progress
+
+    start = time.perf_counter()
+    network_seconds = 0.0
+    relative: list[np.ndarray] = []
+    previous = None
+    writes = []
+    with ThreadPoolExecutor(max_workers=2) as writer, Progress(count, "infer", unit="frame", enabled=progress) as bar:
+        for stems, frames in _prefetched(_chunks(source, count, batch, engine.size)):
+            tick = time.perf_counter()
+            rel, maps = infer_frames(engine, frames, previous, setup.camera, depth, write_size)
+            network_seconds += time.perf_counter() - tick
+            relative.append(rel)
+            previous = frames[-1:]
+            if maps is not None:
+                writes += [writer.submit(_write_depth_frame, depth_dir, png_dir, s, d) for s, d in zip(stems, maps)]
+                # Bound the queue (memory) and surface write errors early.
+                while len(writes) > 4 * batch:
+                    writes.pop(0).result()
+            bar.update(len(stems))
+        for w in writes:
+            w.result()
+    poses_camera = chain_poses(np.concatenate(relative))
+    if len(poses_camera) != count:
+        raise DataError(f"{source.path}: read {len(poses_camera)} frames, expected {count}")
+    elapsed = time.perf_counter() - start
+
+    if setup.T_cam0_camera is not None:
+        poses, pose_frame = camera_to_cam0(poses_camera, setup.T_cam0_camera), "cam0"
+    else:
+        poses, pose_frame = poses_camera, "camera"
+    paths = {"poses": out / "poses.txt", "poses_tum": out / "poses_tum.txt", "metadata": out / "infer.json"}
+    write_poses(paths["poses"], poses)
+    write_tum(paths["poses_tum"], times, poses)
+    gt_path = _ground_truth_path(source) if pose_frame == "cam0" else None
+    if plot:
+        from undeepvo.data.kitti import read_poses
+        from undeepvo.inference.plots import plot_top_view
+
+        reference = read_poses(gt_path)[:count] if gt_path is not None else None
+        paths["trajectory_plot"] = plot_top_view(
+            poses, out / "trajectory.png", title=f"undeepvo infer: {source.path.name} ({count} frames)",
+            reference=reference, reference_label=f"ground truth ({gt_path.name})" if gt_path else "",
+        )
+    if depth:
+        paths["depth"], paths["depth_png"] = depth_dir, png_dir
+
+    steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+    summary = {
+        "status": "complete",
+        "undeepvo_version": __version__,
+        "source": str(source.path),
+        "source_kind": source.kind,
+        "checkpoint": str(checkpoint_or_engine) if not isinstance(checkpoint_or_engine, InferenceEngine) else None,
+        "checkpoint_step": getattr(engine, "checkpoint_step", None),
+        "frames": count,
+        "first_frame": source.stems[0],
+        "last_frame": source.stems[count - 1],
+        "image_size": list(source.size),
+        "network_size": list(engine.size),
+        "intrinsics": _camera_dict(setup.camera),
+        "intrinsics_from": setup.intrinsics_from,
+        "train_camera": _camera_dict(engine.train_camera),
+        "focal_scale": engine.focal_scale(setup.camera),
+        "camera_index": camera_index if setup.calib_path is not None else None,
+        "pose_frame": pose_frame,
+        "T_cam0_camera": setup.T_cam0_camera.tolist() if setup.T_cam0_camera is not None else None,
+        "timestamps_from": times_from,
+        "ground_truth": str(gt_path) if gt_path is not None else None,
+        "path_length_m": float(steps.sum()),
+        "depth_size": (list(source.size) if depth_size == "input" else list(engine.size)) if depth else None,
+        "device": str(engine.device),
+        "precision": engine.precision,
+        "batch": batch,
+        "seconds": elapsed,
+        "frames_per_s": count / elapsed if elapsed > 0 else None,
+        "network_seconds": network_seconds,
+        "network_frames_per_s": count / network_seconds if network_seconds > 0 else None,
+        "paths": {k: str(v) for k, v in paths.items()},
+    }
+    paths["metadata"].write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
