@@ -275,55 +275,75 @@ def peak_rss_mb(script: str, spec: dict, timeout_s: float = 300.0) -> float | No
 # -- one model ----------------------------------------------------------------------------------
 
 
-def bench_model(depth_net, pose_net, *, config: dict, checkpoint=None, batch: int = 8, timing: Timing, threads: int, matmul_peaks: dict, onnx: bool = True, log=lambda message: None) -> dict:
-    """Every variant of one pair of networks, their cost, and the peak RSS of the best settings.
+def bench_variants(depth_net, pose_net, batches, timing: Timing, threads: int, export_dir=None, log=lambda message: None):
+    """Rates of every variant at each batch size.
 
-    Returns a dict with ``pose_hz``, ``depth_hz``, ``full_hz``, ``peak_rss_mb`` (best setting,
-    batch 1), ``best_variant``, ``variants`` (list of rate dicts), ``gflop_per_frame``, ``gflops``
-    (achieved GFLOP/s per network at the best setting), ``peak_fraction``, ``peak_rss_mb_by_variant``.
+    The ONNX variant exports to ``export_dir`` (skipped when None or when onnx/onnxruntime are
+    missing). Returns ``(variants, skipped, onnx_paths)``: a list of rate dicts (see
+    :func:`measure_rates`) with ``variant``, ``backend``, ``precision``, ``channels_last``; a dict
+    of skipped variant -> reason; and the exported files (or None).
     """
-    size = tuple(depth_net.size)
-    batches = sorted({1, batch})
     variants, skipped = [], {}
     for name, (precision, channels_last) in TORCH_VARIANTS.items():
         for b in batches:
             rates = bench_torch_variant(depth_net, pose_net, b, precision, channels_last, timing)
             variants.append({"variant": name, "backend": "torch", "precision": precision, "channels_last": channels_last, **rates})
             log(_rates_line(variants[-1]))
-    with tempfile.TemporaryDirectory(prefix="undeepvo-bench-") as tmp:
-        onnx_paths = None
-        if onnx:
-            try:
-                from undeepvo.export import OnnxModels, export_onnx
+    if export_dir is None:
+        return variants, skipped, None
+    try:
+        from undeepvo.export import OnnxModels, export_onnx
 
-                onnx_paths = export_onnx(depth_net, pose_net, tmp)
-                models = OnnxModels(onnx_paths["pose"], onnx_paths["depth"], size, threads=threads)
-            except (ImportError, UndeepvoError) as exc:
-                skipped[ONNX_VARIANT] = f"{type(exc).__name__}: {exc}"
-                onnx_paths = None
-            if onnx_paths is not None:
-                for b in batches:
-                    rates = bench_onnx_variant(models, b, timing)
-                    variants.append({"variant": ONNX_VARIANT, "backend": "onnxruntime", "precision": "fp32", "channels_last": False, **rates})
-                    log(_rates_line(variants[-1]))
-                del models
-        batch1 = [v for v in variants if v["batch"] == 1]
-        best = max(batch1, key=lambda v: v["full_hz"])
-        best_torch = max((v for v in batch1 if v["backend"] == "torch"), key=lambda v: v["full_hz"])
-        rss = {}
-        iterations = 2 if timing.max_iterations <= 1 else 5
-        torch_spec = {
-            "threads": threads, "checkpoint": str(checkpoint) if checkpoint else None, "config": config,
-            "size": list(size), "precision": best_torch["precision"], "channels_last": best_torch["channels_last"],
-            "iterations": iterations,
-        }
-        rss[best_torch["variant"]] = peak_rss_mb(TORCH_RSS_PROBE, torch_spec)
-        if onnx_paths is not None:
-            onnx_spec = {"threads": threads, "pose": str(onnx_paths["pose"]), "depth": str(onnx_paths["depth"]), "size": list(size), "iterations": iterations}
-            rss[ONNX_VARIANT] = peak_rss_mb(ONNX_RSS_PROBE, onnx_spec)
-        log("peak RSS of an inference-only process: " + ", ".join(f"{k} {_fmt(v, 0)} MiB" for k, v in rss.items()))
+        onnx_paths = export_onnx(depth_net, pose_net, export_dir)
+        models = OnnxModels(onnx_paths["pose"], onnx_paths["depth"], depth_net.size, threads=threads)
+    except (ImportError, UndeepvoError) as exc:
+        skipped[ONNX_VARIANT] = f"{type(exc).__name__}: {exc}"
+        return variants, skipped, None
+    for b in batches:
+        rates = bench_onnx_variant(models, b, timing)
+        variants.append({"variant": ONNX_VARIANT, "backend": "onnxruntime", "precision": "fp32", "channels_last": False, **rates})
+        log(_rates_line(variants[-1]))
+    return variants, skipped, onnx_paths
+
+
+def best_settings_rss(variants, onnx_paths, *, config: dict, checkpoint, size, threads: int, iterations: int) -> dict:
+    """Peak RSS (MiB) of inference-only processes for the fastest PyTorch variant at batch 1 and,
+    when exported, for ONNX Runtime: ``{variant name: MiB}``."""
+    best_torch = max((v for v in variants if v["batch"] == 1 and v["backend"] == "torch"), key=lambda v: v["full_hz"])
+    torch_spec = {
+        "threads": threads, "checkpoint": str(checkpoint) if checkpoint else None, "config": config,
+        "size": list(size), "precision": best_torch["precision"], "channels_last": best_torch["channels_last"],
+        "iterations": iterations,
+    }
+    rss = {best_torch["variant"]: peak_rss_mb(TORCH_RSS_PROBE, torch_spec)}
+    if onnx_paths is not None:
+        onnx_spec = {"threads": threads, "pose": str(onnx_paths["pose"]), "depth": str(onnx_paths["depth"]), "size": list(size), "iterations": iterations}
+        rss[ONNX_VARIANT] = peak_rss_mb(ONNX_RSS_PROBE, onnx_spec)
+    return rss
+
+
+def bench_model(depth_net, pose_net, *, config: dict, checkpoint=None, batch: int = 8, timing: Timing, threads: int, matmul_peaks: dict, onnx: bool = True, log=lambda message: None) -> dict:
+    """Every variant of one pair of networks, their cost, and the peak RSS of the best settings.
+
+    Returns a dict with ``pose_hz``, ``depth_hz``, ``full_hz``, ``peak_rss_mb`` (best setting,
+    batch 1), ``best_variant``, ``variants`` (list of rate dicts), ``gflop_per_frame``, ``gflops``
+    (achieved GFLOP/s per network at the best setting), ``peak_fraction`` (of the matmul peak of
+    the best setting's precision), ``peak_rss_mb_by_variant``, ``skipped``, ``params``.
+    """
+    size = tuple(depth_net.size)
+    with tempfile.TemporaryDirectory(prefix="undeepvo-bench-") as tmp:
+        # The export folder must outlive the ONNX memory probe, which loads the files again.
+        variants, skipped, onnx_paths = bench_variants(
+            depth_net, pose_net, sorted({1, batch}), timing, threads, tmp if onnx else None, log
+        )
+        rss = best_settings_rss(
+            variants, onnx_paths, config=config, checkpoint=checkpoint, size=size, threads=threads,
+            iterations=2 if timing.max_iterations <= 1 else 5,
+        )
+    log("peak RSS of an inference-only process: " + ", ".join(f"{k} {_fmt(v, 0)} MiB" for k, v in rss.items()))
+    best = max((v for v in variants if v["batch"] == 1), key=lambda v: v["full_hz"])
     flops = count_flops(depth_net, pose_net)
-    peak = matmul_peaks["bf16" if best["precision"] == "bf16" else "fp32"]
+    peak_name = "bf16" if best["precision"] == "bf16" else "fp32"
     achieved = {net: flops[net] * best[f"{net}_hz"] / 1e9 for net in ("pose", "depth", "full")}
     return {
         "pose_hz": best["pose_hz"], "depth_hz": best["depth_hz"], "full_hz": best["full_hz"],
@@ -333,8 +353,8 @@ def bench_model(depth_net, pose_net, *, config: dict, checkpoint=None, batch: in
         "skipped": skipped,
         "gflop_per_frame": {net: value / 1e9 for net, value in flops.items()},
         "gflops": achieved,
-        "peak_fraction": {net: value / peak for net, value in achieved.items()},
-        "peak_fraction_of": f"matmul_peak_gflops{'_bf16' if best['precision'] == 'bf16' else ''}",
+        "peak_fraction": {net: value / matmul_peaks[peak_name] for net, value in achieved.items()},
+        "peak_fraction_of": "matmul_peak_gflops" + ("_bf16" if peak_name == "bf16" else ""),
         "peak_rss_mb_by_variant": rss,
         "params": {"pose": _count(pose_net), "depth": _count(depth_net)},
     }
@@ -467,6 +487,14 @@ def _primary_model(preset: str, checkpoint, size):
     return depth_net, pose_net, config, {"preset": preset, "checkpoint": None}
 
 
+def _model_report(depth_net, pose_net, config: dict, source: dict, checkpoint, common: dict) -> dict:
+    """:func:`bench_model` plus the model's description and the targets it meets."""
+    report = bench_model(depth_net, pose_net, config=config, checkpoint=checkpoint, **common)
+    report["model"] = {**source, "width": config["model"]["width"], "size": list(depth_net.size), "params": report.pop("params")}
+    report["targets"] = _targets(report)
+    return report
+
+
 def run_bench(preset: str = "paper", checkpoint=None, size=None, threads: int | None = None, quick: bool = False, batch: int = 8, compare: bool = True, train: bool = True, train_size=None, onnx: bool = True, log=lambda message: None) -> dict:
     """The full benchmark (see the module docstring) as a JSON-ready dict.
 
@@ -477,6 +505,8 @@ def run_bench(preset: str = "paper", checkpoint=None, size=None, threads: int | 
         quick: minimal iterations (for tests; numbers are rough). batch: the batched case.
         compare: also benchmark the other preset's width at the same size (the width is a choice).
         train: measure training speed at the cpu preset (``train_size`` overrides its size).
+
+    Sets torch's intra-op thread count for the process when ``threads`` is given.
     """
     torch.manual_seed(0)
     if threads is not None:
@@ -492,43 +522,26 @@ def run_bench(preset: str = "paper", checkpoint=None, size=None, threads: int | 
     load_before = _load_average()
     log(f"bench: {threads} threads, load average {load_before}")
 
+    depth_net, pose_net, config, source = _primary_model(preset, checkpoint, size)
+    size = tuple(depth_net.size)
+
     peak_timing = Timing(warmup=1, repeats=2, min_repeat_s=0.0, max_iterations=1) if quick else None
     peaks = {"fp32": matmul_peak_gflops(2048, torch.float32, peak_timing), "bf16": matmul_peak_gflops(2048, torch.bfloat16, peak_timing)}
     log(f"matmul peak (2048x2048): fp32 {peaks['fp32']:.0f} GFLOP/s, bf16 {peaks['bf16']:.0f} GFLOP/s")
-
-    depth_net, pose_net, config, source = _primary_model(preset, checkpoint, size)
-    size = tuple(depth_net.size)
     common = dict(batch=batch, timing=timing, threads=threads, matmul_peaks=peaks, onnx=onnx, log=log)
-    model_info = {**source, "width": config["model"]["width"], "size": list(size)}
-    log(f"model: {model_info}")
-    report = bench_model(depth_net, pose_net, config=config, checkpoint=checkpoint, **common)
-    result = {
-        "pose_hz": report["pose_hz"], "depth_hz": report["depth_hz"], "full_hz": report["full_hz"],
-        "peak_rss_mb": report["peak_rss_mb"],
-        "best_variant": report["best_variant"],
-        "model": {**model_info, "params": report["params"]},
-        "variants": report["variants"],
-        "gflop_per_frame": report["gflop_per_frame"],
-        "gflops": report["gflops"],
-        "peak_fraction": report["peak_fraction"],
-        "peak_fraction_of": report["peak_fraction_of"],
-        "peak_rss_mb_by_variant": report["peak_rss_mb_by_variant"],
-        "skipped": report["skipped"],
-        "matmul_peak_gflops": peaks["fp32"],
-        "matmul_peak_gflops_bf16": peaks["bf16"],
-        "targets": _targets(report),
-    }
+    log(f"model: {source} width {config['model']['width']} at {size[0]}x{size[1]}")
+    result = _model_report(depth_net, pose_net, config, source, checkpoint, common)
+    result["matmul_peak_gflops"] = peaks["fp32"]
+    result["matmul_peak_gflops_bf16"] = peaks["bf16"]
     if compare:
-        other = "cpu" if config["model"]["width"] != PRESETS["cpu"]["model"]["width"] else "paper"
-        other_config = resolve_config(other, overrides=[f"data.size=[{size[0]}, {size[1]}]"])
         from undeepvo.models.factory import build_models
 
+        other = "cpu" if config["model"]["width"] != PRESETS["cpu"]["model"]["width"] else "paper"
+        other_config = resolve_config(other, overrides=[f"data.size=[{size[0]}, {size[1]}]"])
         other_depth, other_pose = build_models(other_config)
         log(f"comparison model: {other} preset width {other_config['model']['width']} at {size[0]}x{size[1]}")
-        other_report = bench_model(other_depth, other_pose, config=other_config, **common)
-        other_report["model"] = {"preset": other, "checkpoint": None, "width": other_config["model"]["width"], "size": list(size), "params": other_report.pop("params")}
-        other_report["targets"] = _targets(other_report)
-        result["comparison"] = other_report
+        other_source = {"preset": other, "checkpoint": None}
+        result["comparison"] = _model_report(other_depth, other_pose, other_config, other_source, None, common)
     if train:
         train_config = resolve_config("cpu", overrides=[] if train_size is None else [f"data.size=[{train_size[0]}, {train_size[1]}]"])
         train_timing = Timing(warmup=1, repeats=1, min_repeat_s=0.0, max_iterations=1) if quick else None

@@ -48,7 +48,8 @@ DEFAULT_CONFIG: dict = {
         "pose_lambda_p": 1.0,
         "pose_lambda_o": 10.0,
         "temporal_photometric": 1.0,  # frames k <-> k+1, both directions
-        "geometric_registration": 0.05,  # 3D point registration, metres, both directions
+        "geometric_registration": 0.1,  # 3D point registration, both directions
+        "relative_registration": True,  # residual / mean z (False: metres, as printed in the paper)
         "smoothness": 0.001,  # edge-aware smoothness of mean-normalised depth, / 2**scale
         "temporal_both_sides": True,  # temporal terms on the right sequence too
     },

@@ -106,7 +106,7 @@ def _reproject(depth_target, T_source_target, K):
     return points_source, pix, in_front
 
 
-def _temporal_one_way(image_target, depth_target, image_source, depth_source, T_source_target, K, ssim_weight):
+def _temporal_one_way(image_target, depth_target, image_source, depth_source, T_source_target, K, ssim_weight, relative):
     """Photometric and 3D registration error of one direction (target <- source).
 
     One bilinear sampling fetches both the source image and the source's own 3D points.
@@ -118,16 +118,28 @@ def _temporal_one_way(image_target, depth_target, image_source, depth_source, T_
     synthesized, sampled_points = sampled[:, :3], sampled[:, 3:]
     photo = masked_mean(photometric_error(synthesized, image_target.float(), ssim_weight), valid)
     # The paper's L_geo: the target's points transformed into the source frame against the
-    # source's own points at the corresponding pixel (L1, metres).
-    geo = masked_mean((points_target_in_source - sampled_points).abs().sum(1, keepdim=True), valid)
+    # source's own points at the corresponding pixel (L1 over x, y, z).
+    residual = (points_target_in_source - sampled_points).abs().sum(1, keepdim=True)
+    if relative:
+        # Divided by the mean z of the two points: see temporal_losses for why.
+        residual = residual / (0.5 * (points_target_in_source[:, 2:3] + sampled_points[:, 2:3])).clamp(min=1e-3)
+    geo = masked_mean(residual, valid)
     return photo, geo, synthesized
 
 
-def temporal_losses(image_k, image_k1, depth_k, depth_k1, T_k_k1, K, ssim_weight: float = 0.85):
+def temporal_losses(image_k, image_k1, depth_k, depth_k1, T_k_k1, K, ssim_weight: float = 0.85, relative_registration: bool = True):
     """Temporal photometric and 3D geometric registration losses, both directions.
 
     ``I'_k`` is synthesised from ``I_{k+1}`` with ``D_k`` and the transform taking frame-k points
     into frame k+1 (``T_k1_k``), ``I'_{k+1}`` from ``I_k`` with ``D_{k+1}`` and ``T_k_k1``.
+
+    The registration residual ``|T P_k - P_{k+1}|_1`` is in metres in the paper. In metres it is
+    dominated by far points and by depth edges (where bilinear sampling mixes a near and a far
+    depth), and since every residual grows with depth it prefers a scene that is *too near*: on
+    the synthetic world's exact GT it is lowest at depth x0.8-0.9, not x1.0. With
+    ``relative_registration`` (the default) each residual is divided by the mean z of the two
+    points, which keeps the paper's 3D comparison (points moved by T, all three coordinates) but
+    weighs every pixel by relative error; on GT it is then minimal at x1.0.
 
     Args:
         image_k, image_k1: ``(B, 3, H, W)``.
@@ -139,19 +151,20 @@ def temporal_losses(image_k, image_k1, depth_k, depth_k1, T_k_k1, K, ssim_weight
         ``(photometric, geometric, synthesized_k, synthesized_k1)``.
     """
     T_k1_k = invert_se3(T_k_k1.float())
-    photo_a, geo_a, synth_k = _temporal_one_way(image_k, depth_k, image_k1, depth_k1, T_k1_k, K, ssim_weight)
-    photo_b, geo_b, synth_k1 = _temporal_one_way(image_k1, depth_k1, image_k, depth_k, T_k_k1.float(), K, ssim_weight)
+    rel = relative_registration
+    photo_a, geo_a, synth_k = _temporal_one_way(image_k, depth_k, image_k1, depth_k1, T_k1_k, K, ssim_weight, rel)
+    photo_b, geo_b, synth_k1 = _temporal_one_way(image_k1, depth_k1, image_k, depth_k, T_k_k1.float(), K, ssim_weight, rel)
     return photo_a + photo_b, geo_a + geo_b, synth_k, synth_k1
 
 
-def geometric_registration_loss(depth_k, depth_k1, T_k_k1, K) -> torch.Tensor:
+def geometric_registration_loss(depth_k, depth_k1, T_k_k1, K, relative: bool = True) -> torch.Tensor:
     """The 3D geometric registration loss alone (both directions), for tests and analysis.
 
-    Args as :func:`temporal_losses`; returns a scalar in metres.
+    Args as :func:`temporal_losses`; returns a scalar (metres when ``relative`` is False).
     """
     zeros_k = torch.zeros(depth_k.shape[0], 3, *depth_k.shape[-2:], dtype=torch.float32, device=depth_k.device)
     zeros_k1 = torch.zeros(depth_k1.shape[0], 3, *depth_k1.shape[-2:], dtype=torch.float32, device=depth_k1.device)
-    _, geo, _, _ = temporal_losses(zeros_k, zeros_k1, depth_k, depth_k1, T_k_k1, K, ssim_weight=0.0)
+    _, geo, _, _ = temporal_losses(zeros_k, zeros_k1, depth_k, depth_k1, T_k_k1, K, 0.0, relative)
     return geo
 
 

@@ -68,7 +68,8 @@ def undeepvo_loss(images: dict, depths: dict, poses: dict, K: torch.Tensor, base
                 visuals["left_from_right"] = l_from_r.detach()
         for side in sides:
             photo, geo, synth_k, _ = temporal_losses(
-                img[f"{side}_k"], img[f"{side}_k1"], d[f"{side}_k"], d[f"{side}_k1"], T[side], K_s, weights["ssim_weight"]
+                img[f"{side}_k"], img[f"{side}_k1"], d[f"{side}_k"], d[f"{side}_k1"], T[side], K_s, weights["ssim_weight"],
+                weights.get("relative_registration", True),
             )
             sums["temporal_photometric"] = sums["temporal_photometric"] + photo
             sums["geometric_registration"] = sums["geometric_registration"] + geo

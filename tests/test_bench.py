@@ -1,0 +1,128 @@
+"""`undeepvo bench`: a --quick run yields the documented JSON with sane numbers (no timing thresholds).
+
+The runs use one thread: on a shared 2-core machine, two OpenMP threads whose core is taken by
+another process spin at every barrier and tiny networks then run 100x slower.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from pathlib import Path
+
+import pytest
+
+from undeepvo.bench import (
+    _PEAK_RSS,
+    ONNX_VARIANT,
+    TARGETS,
+    TORCH_VARIANTS,
+    Timing,
+    count_flops,
+    parse_size,
+    peak_rss_mb,
+    run_bench,
+    seconds_per_call,
+)
+from undeepvo.cli import main
+from undeepvo.errors import ConfigError
+from undeepvo.models import DepthNet, PoseNet
+
+
+def positive_finite(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value > 0
+
+
+def assert_model_report(report: dict, batch: int):
+    for key in ("pose_hz", "depth_hz", "full_hz", "peak_rss_mb"):
+        assert positive_finite(report[key]), (key, report[key])
+    names = {(v["variant"], v["batch"]) for v in report["variants"]}
+    expected = {(name, b) for name in [*TORCH_VARIANTS, ONNX_VARIANT] for b in (1, batch)}
+    assert names == expected
+    for v in report["variants"]:
+        assert all(positive_finite(v[k]) for k in ("pose_hz", "depth_hz", "full_hz", "pose_ms", "depth_ms", "full_ms")), v
+    best = next(v for v in report["variants"] if v["variant"] == report["best_variant"] and v["batch"] == 1)
+    assert best["full_hz"] == report["full_hz"] == max(v["full_hz"] for v in report["variants"] if v["batch"] == 1)
+    for net in ("pose", "depth", "full"):
+        assert positive_finite(report["gflop_per_frame"][net]) and positive_finite(report["gflops"][net])
+        assert positive_finite(report["peak_fraction"][net])
+    assert report["gflop_per_frame"]["full"] == pytest.approx(report["gflop_per_frame"]["pose"] + report["gflop_per_frame"]["depth"])
+    assert set(report["targets"]) == set(TARGETS)
+    for key, t in report["targets"].items():
+        assert t["target"] == TARGETS[key] and t["value"] == report[key] and isinstance(t["met"], bool)
+
+
+def test_quick_bench_cli_writes_the_documented_json(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    argv = ["bench", "--quick", "--preset", "cpu", "--size", "64x32", "--train-size", "64x32", "--batch", "2", "--threads", "1", "--json", str(out)]
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "pose Hz" in printed and "targets" in printed and "training, cpu preset" in printed
+    result = json.loads(out.read_text())
+
+    assert_model_report(result, batch=2)
+    assert result["model"]["preset"] == "cpu" and result["model"]["width"] == 0.25 and result["model"]["size"] == [64, 32]
+    assert positive_finite(result["matmul_peak_gflops"]) and positive_finite(result["matmul_peak_gflops_bf16"])
+    assert set(result["train_samples_per_s"]) == {"fp32", "bf16", "channels_last"}
+    assert all(positive_finite(v) for v in result["train_samples_per_s"].values())
+    assert result["train"]["size"] == [64, 32] and result["train"]["batch_size"] == 4
+    machine = result["machine"]
+    assert machine["threads"] == 1 and machine["torch"] and machine["cpu"] is not None and machine["platform"]
+    # The width is a choice: the other preset's model is reported beside it, at the same size.
+    comparison = result["comparison"]
+    assert comparison["model"]["width"] == 1.0 and comparison["model"]["size"] == [64, 32]
+    assert_model_report(comparison, batch=2)
+    # More channels cost more FLOPs: the counter really counts the convolutions.
+    assert comparison["gflop_per_frame"]["depth"] > 10 * result["gflop_per_frame"]["depth"]
+
+
+def test_bench_of_a_checkpoint_uses_its_model(tiny_checkpoint):
+    result = run_bench(checkpoint=tiny_checkpoint, quick=True, batch=2, threads=1, compare=False, train=False)
+    assert result["model"]["checkpoint"] == str(tiny_checkpoint)
+    assert result["model"]["size"] == [64, 32] and result["model"]["width"] == 0.125
+    assert "comparison" not in result and "train_samples_per_s" not in result
+    assert positive_finite(result["peak_rss_mb"])
+
+
+def test_bench_refuses_a_size_the_checkpoint_was_not_trained_at(tiny_checkpoint):
+    with pytest.raises(ConfigError, match="differs from the checkpoint's input size 64x32"):
+        run_bench(checkpoint=tiny_checkpoint, size=(416, 128), quick=True, threads=1)
+
+
+def test_cli_bench_bad_size_is_one_clear_error(capsys):
+    assert main(["bench", "--quick", "--size", "416by128"]) == 2
+    assert "size must be WxH" in capsys.readouterr().err
+
+
+def test_parse_size():
+    assert parse_size("416x128") == (416, 128)
+    assert parse_size("256X80") == (256, 80)
+    for bad in ("416", "x128", "8x8", "a x b"):
+        with pytest.raises(ConfigError):
+            parse_size(bad)
+
+
+def test_peak_rss_is_the_child_process_own():
+    """ru_maxrss would report at least this (torch-loaded) process's RSS for any child; the probe
+    must report only the child's own memory."""
+    own_rss_kib = int(re.search(r"VmRSS:\s+(\d+)", Path("/proc/self/status").read_text()).group(1))
+    assert own_rss_kib > 150 * 1024  # torch is imported here
+    bare_child = _PEAK_RSS + "import json\npeak, source = peak_kib()\nprint(json.dumps({'peak_kib': peak}))\n"
+    child_mb = peak_rss_mb(bare_child, {})
+    assert 1 < child_mb < 100  # a bare Python interpreter
+
+
+def test_seconds_per_call_runs_warmup_calibration_and_repeats():
+    calls = []
+    seconds = seconds_per_call(lambda: calls.append(1), Timing(warmup=2, repeats=3, min_repeat_s=0.0, max_iterations=1))
+    assert len(calls) == 2 + 1 + 3  # warm-up, one calibration call, three single-call repeats
+    assert seconds >= 0
+
+
+def test_flops_scale_with_pixels():
+    """Convolution FLOPs grow with the pixel count: 4x pixels (sizes divisible by 2**7) is 4x."""
+    small = count_flops(DepthNet((256, 128), width=0.125), PoseNet((256, 128), width=0.125))
+    large = count_flops(DepthNet((512, 256), width=0.125), PoseNet((512, 256), width=0.125))
+    assert large["depth"] == 4 * small["depth"]
+    assert small["full"] == small["pose"] + small["depth"] and small["pose"] > 0

@@ -1,0 +1,174 @@
+"""Every loss term on the synthetic world's exact ground truth: at (or next to) its minimum at the
+GT depth and pose, and larger when depth or pose is perturbed."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from undeepvo.geometry.camera import Camera
+from undeepvo.geometry.pose import euler_to_matrix, matrix_to_pose_vec
+from undeepvo.losses.terms import (
+    disparity_consistency_loss,
+    edge_aware_smoothness,
+    geometric_registration_loss,
+    pose_consistency_loss,
+    spatial_photometric_loss,
+    stereo_disparities,
+    temporal_losses,
+)
+from undeepvo.losses.undeepvo import UnDeepVOLoss
+from undeepvo.config import DEFAULT_CONFIG
+
+SKY_DEPTH_M = 1000.0  # the sky is at infinity; any far value works for warping
+SCALES = (0.8, 0.9, 1.0, 1.1, 1.25)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """Four views (left/right at k and k+1) with exact depth, and the left camera's T_k_k1."""
+    from undeepvo.synth.render import render_views, stereo_poses
+    from undeepvo.synth.world import build_world
+
+    world, route = build_world(seed=3, sequence="00", frames=30)
+    W, H = 208, 64
+    camera = Camera(0.58 * W, 0.58 * W, (W - 1) / 2, (H - 1) / 2, W, H)
+    k = 12
+    T_world = np.concatenate([stereo_poses(route.T_world_cam0[k], 0.06, 0.54), stereo_poses(route.T_world_cam0[k + 1], 0.06, 0.54)])
+    rgb, depth = render_views(world, T_world, camera)  # views: left_k, right_k, left_k1, right_k1
+    depth = torch.where(torch.isfinite(depth), depth, torch.full_like(depth, SKY_DEPTH_M))
+    img = rgb.permute(0, 3, 1, 2).float()
+    d = depth[:, None].float()
+    T_k_k1 = torch.as_tensor(np.linalg.inv(T_world[0]) @ T_world[2], dtype=torch.float32)[None]
+    assert 0.4 < float(T_k_k1[0, :3, 3].norm()) < 1.6  # a real motion between the frames
+    return {
+        "left_k": img[0:1], "right_k": img[1:2], "left_k1": img[2:3], "right_k1": img[3:4],
+        "d_left_k": d[0:1], "d_right_k": d[1:2], "d_left_k1": d[2:3], "d_right_k1": d[3:4],
+        "T_k_k1": T_k_k1, "T_right_k_k1": torch.as_tensor(np.linalg.inv(T_world[1]) @ T_world[3], dtype=torch.float32)[None],
+        "K": camera.K_tensor()[None], "baseline": torch.tensor([0.54]),
+    }
+
+
+def argmin_scale(values: dict) -> float:
+    return min(values, key=values.get)
+
+
+def assert_minimum_at_gt(values: dict, name: str) -> None:
+    assert argmin_scale(values) == 1.0, f"{name}: minimum at depth x{argmin_scale(values)}: {values}"
+    assert values[0.8] > values[1.0] * 1.05 and values[1.25] > values[1.0] * 1.05, f"{name}: not clearly minimal: {values}"
+
+
+def test_spatial_photometric_is_minimal_at_gt_depth(scene):
+    values = {}
+    for s in SCALES:
+        dl, dr = stereo_disparities(scene["d_left_k"] * s, scene["d_right_k"] * s, scene["K"], scene["baseline"])
+        values[s] = float(spatial_photometric_loss(scene["left_k"], scene["right_k"], dl, dr)[0])
+    assert_minimum_at_gt(values, "spatial photometric")
+
+
+def test_disparity_consistency_is_minimal_when_both_views_agree(scene):
+    values = {}
+    for s in SCALES:  # perturb the left depth only: the two disparity maps stop agreeing
+        dl, dr = stereo_disparities(scene["d_left_k"] * s, scene["d_right_k"], scene["K"], scene["baseline"])
+        values[s] = float(disparity_consistency_loss(dl, dr))
+    assert_minimum_at_gt(values, "disparity consistency")
+
+
+def test_pose_consistency_zero_for_equal_and_grows_with_difference(scene):
+    left = matrix_to_pose_vec(scene["T_k_k1"])
+    right = matrix_to_pose_vec(scene["T_right_k_k1"])
+    # The right camera's motion equals the left's up to the baseline lever arm under rotation.
+    assert float(pose_consistency_loss(left, left)) == 0.0
+    true_gap = float(pose_consistency_loss(left, right))
+    bumped = right + torch.tensor([[0.1, 0, 0, 0, 0.01, 0]])
+    assert float(pose_consistency_loss(left, bumped)) > true_gap + 0.1
+
+
+def _temporal(scene, depth_scale=1.0, T=None):
+    photo, geo, _, _ = temporal_losses(
+        scene["left_k"], scene["left_k1"], scene["d_left_k"] * depth_scale, scene["d_left_k1"] * depth_scale,
+        scene["T_k_k1"] if T is None else T, scene["K"],
+    )
+    return float(photo), float(geo)
+
+
+def test_temporal_photometric_and_registration_minimal_at_gt_depth(scene):
+    photo = {s: _temporal(scene, depth_scale=s)[0] for s in SCALES}
+    geo = {s: _temporal(scene, depth_scale=s)[1] for s in SCALES}
+    assert_minimum_at_gt(photo, "temporal photometric")
+    assert_minimum_at_gt(geo, "3D geometric registration")
+    alone = float(geometric_registration_loss(scene["d_left_k"], scene["d_left_k1"], scene["T_k_k1"], scene["K"]))
+    assert alone == pytest.approx(geo[1.0], rel=1e-5)
+
+
+@pytest.mark.parametrize("kind", ["translation", "yaw"])
+def test_temporal_terms_grow_when_the_pose_is_perturbed(scene, kind):
+    def perturbed(amount):
+        T = scene["T_k_k1"].clone()
+        if kind == "translation":
+            T[0, :3, 3] *= 1 + amount
+        else:
+            T[0, :3, :3] = euler_to_matrix(torch.tensor([[0.0, math.radians(2.0) * amount, 0.0]]))[0] @ T[0, :3, :3]
+        return _temporal(scene, T=T)
+
+    gt_photo, gt_geo = _temporal(scene)
+    for amount in (-0.25, 0.25):
+        photo, geo = perturbed(amount)
+        assert photo > gt_photo * 1.05, (kind, amount, photo, gt_photo)
+        assert geo > gt_geo * 1.05, (kind, amount, geo, gt_geo)
+
+
+def test_registration_compares_transformed_points_not_just_depths(scene):
+    # A pure rotation about the optical axis keeps every depth but moves the points: a loss that
+    # only compared sampled depths would not see it; the paper's 3D registration must.
+    T = scene["T_k_k1"].clone()
+    T[0, :3, :3] = euler_to_matrix(torch.tensor([[0.0, 0.0, math.radians(3.0)]]))[0] @ T[0, :3, :3]
+    assert _temporal(scene, T=T)[1] > _temporal(scene)[1] * 1.2
+
+
+def test_smoothness_grows_with_depth_noise(scene):
+    torch.manual_seed(0)
+    d = scene["d_left_k"].clamp(max=80)
+    noisy = d * (1 + 0.1 * torch.randn_like(d))
+    assert float(edge_aware_smoothness(noisy, scene["left_k"])) > float(edge_aware_smoothness(d, scene["left_k"])) * 1.5
+    # Scale-free: multiplying depth by a constant does not change it.
+    assert float(edge_aware_smoothness(d * 3, scene["left_k"])) == pytest.approx(float(edge_aware_smoothness(d, scene["left_k"])), rel=1e-5)
+
+
+def test_full_loss_minimal_at_gt(scene):
+    loss = UnDeepVOLoss({**DEFAULT_CONFIG["loss"], "num_scales": 1})
+    images = {k: scene[k] for k in ("left_k", "left_k1", "right_k", "right_k1")}
+    poses = {"left": matrix_to_pose_vec(scene["T_k_k1"]), "right": matrix_to_pose_vec(scene["T_right_k_k1"])}
+    totals = {}
+    for s in SCALES:
+        depths = {k: [scene[f"d_{k}"] * s] for k in images}
+        totals[s] = float(loss(images, depths, poses, scene["K"], scene["baseline"])[0])
+    assert_minimum_at_gt(totals, "total loss")
+
+
+def test_loss_is_finite_and_differentiable_with_masks_out_of_view(scene):
+    # Depth so small that most pixels project outside the other view: masked, still finite.
+    d = torch.full_like(scene["d_left_k"], 0.6).requires_grad_()
+    dl, dr = stereo_disparities(d, d, scene["K"], scene["baseline"])
+    loss = spatial_photometric_loss(scene["left_k"], scene["right_k"], dl, dr)[0]
+    loss.backward()
+    assert torch.isfinite(loss) and torch.isfinite(d.grad).all()
+
+
+def test_registration_known_value_in_metres_and_relative():
+    # Identity motion; frame k sees a fronto-parallel plane at 10 m, frame k+1 claims 11 m.
+    K = torch.tensor([[[20.0, 0, 7.5], [0, 20.0, 3.5], [0, 0, 1]]])
+    d_k, d_k1 = torch.full((1, 1, 8, 16), 10.0), torch.full((1, 1, 8, 16), 11.0)
+    T = torch.eye(4)[None]
+    from undeepvo.geometry.warp import backproject
+
+    p = backproject(d_k, K)
+    # Per pixel, |P_k - P_k1| = (|x| + |y|) / 10 + 1 in both directions (same pixel, scaled ray).
+    expected_m = float(((p[:, 0].abs() + p[:, 1].abs()) / 10 + 1).mean()) * 2
+    got_m = float(geometric_registration_loss(d_k, d_k1, T, K, relative=False))
+    assert got_m == pytest.approx(expected_m, rel=1e-5)
+    got_rel = float(geometric_registration_loss(d_k, d_k1, T, K, relative=True))
+    assert got_rel == pytest.approx(expected_m / 10.5, rel=1e-5)
