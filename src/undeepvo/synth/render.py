@@ -151,20 +151,24 @@ def interval_coverage(x: torch.Tensor, a, b, width: torch.Tensor) -> torch.Tenso
 def pulse_coverage(x: torch.Tensor, period, start, stop, width: torch.Tensor) -> torch.Tensor:
     """Box-filtered periodic pulses: the footprint's coverage by ``[start + kP, stop + kP)``.
 
-    Exact for any footprint (the pulse train's integral is evaluated at both ends), so the
-    pattern fades smoothly to its duty cycle ``(stop - start) / period`` when it gets too fine.
-    ``period``, ``start`` and ``stop`` may be floats or ``(n,)`` tensors; ``width`` must be positive.
+    Exact for any footprint (the pulse train's integral is evaluated at both ends of the
+    footprint), so the pattern fades smoothly to its duty cycle ``(stop - start) / period`` when
+    it gets too fine. All arguments broadcast together (floats or tensors), which lets a caller
+    evaluate several patterns in one call, e.g. ``x`` of shape ``(2, n)`` for two coordinates.
+
+    Returns:
+        Coverage in [0, 1], with the broadcast shape of the arguments.
     """
-    x = x - torch.floor(x / period) * period  # small arguments keep float32 precise far from 0
-    duty = stop - start
-    half = width * 0.5
-
-    def integral(y):
-        k = torch.floor(y / period)
-        inside = (y - k * period - start).clamp_(min=0.0)
-        return k * duty + (inside.clamp_(max=duty) if isinstance(duty, float) else torch.minimum(inside, duty))
-
-    return ((integral(x + half) - integral(x - half)) / width).clamp_(0.0, 1.0)
+    y = x / period  # in periods
+    y = y - torch.floor(y)  # small arguments keep float32 precise far from the origin
+    half = width / (2 * period)
+    s, duty = start / period, (stop - start) / period
+    hi, lo, s, duty = torch.broadcast_tensors(y + half, y - half, torch.as_tensor(s), torch.as_tensor(duty))
+    ends = torch.stack([hi, lo])  # (2, ...): both ends of the footprint
+    k = torch.floor(ends)
+    integral = k * duty + (ends - k - s).clamp_(min=0.0)
+    integral = integral - (integral - k * duty - duty).clamp_(min=0.0)  # min(., k * duty + duty)
+    return ((integral[0] - integral[1]) / (2 * half)).clamp_(0.0, 1.0)
 
 
 def hash01(a: torch.Tensor, b: torch.Tensor, seed: torch.Tensor | float = 0.0) -> torch.Tensor:
@@ -244,6 +248,7 @@ def _union(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 _MORTAR = torch.tensor([0.72, 0.7, 0.66])
+_BRICK_PERIODS = torch.tensor([[0.24], [0.08]])  # brick length, course height (metres)
 _FRAME_DARK = torch.tensor([0.2, 0.19, 0.18])
 _FRAME_LIGHT = torch.tensor([0.85, 0.84, 0.8])
 
@@ -252,25 +257,27 @@ def _brick_wall(s: Surface, u, v, fp, detail, coarse):
     brick_len, brick_h, mortar = 0.24, 0.08, 0.014
     row = torch.floor(v / brick_h)
     us = u + torch.remainder(row, 2.0) * (brick_len / 2)  # running bond
-    in_mortar = _union(pulse_coverage(us, brick_len, 0.0, mortar, fp), pulse_coverage(v, brick_h, 0.0, mortar, fp))
+    joints = pulse_coverage(torch.stack([us, v]), _BRICK_PERIODS, 0.0, mortar, fp)  # (2, n)
+    in_mortar = _union(joints[0], joints[1])
     tint = 1.0 + (hash01(row, torch.floor(us / brick_len), s.seed) - 0.5) * 0.45 * fade(fp, brick_h)
     weather = 1.0 + 0.15 * coarse
-    brick = s.color_a * (tint * (1.0 + 0.15 * detail) * weather)[:, None]
+    brick = s.color_a * (tint * (1.0 + 0.22 * detail) * weather)[:, None]
     return _lerp(brick, _MORTAR * weather[:, None], in_mortar)
 
 
 def _plaster_wall(s: Surface, u, v, fp, detail, coarse):
     cornice = pulse_coverage(v, s.param(0), 0.0, 0.22, fp)  # a ledge at every floor
-    shade = (1.0 + 0.18 * detail + 0.12 * coarse) * (1.0 - 0.25 * cornice)
+    shade = (1.0 + 0.3 * detail + 0.15 * coarse) * (1.0 - 0.3 * cornice)
     return s.color_a * shade[:, None]
 
 
 def _panel_wall(s: Surface, u, v, fp, detail, coarse):
     panel_w, panel_h = s.param(1), s.param(0) / 2
-    joint = _union(pulse_coverage(u, panel_w, 0.0, 0.03, fp), pulse_coverage(v, panel_h, 0.0, 0.03, fp))
+    joints = pulse_coverage(torch.stack([u, v]), torch.stack([panel_w, panel_h]), 0.0, 0.03, fp)
+    joint = _union(joints[0], joints[1])
     cell = hash01(torch.floor(u / panel_w), torch.floor(v / panel_h), s.seed)
     tint = 1.0 + (cell - 0.5) * 0.25 * fade(fp, panel_h)
-    return s.color_a * (tint * (1.0 + 0.12 * detail + 0.06 * coarse) * (1 - 0.55 * joint))[:, None]
+    return s.color_a * (tint * (1.0 + 0.25 * detail + 0.1 * coarse) * (1 - 0.55 * joint))[:, None]
 
 
 _WALLS = {Material.BRICK: _brick_wall, Material.PLASTER: _plaster_wall, Material.PANEL: _panel_wall}
@@ -286,15 +293,16 @@ def _with_windows(s: Surface, wall, u, face_w, z, fp, detail):
     in_facade = interval_coverage(ur, 0.0, n_cols * spacing, fp) * interval_coverage(z, 0.0, s.hi[:, 2] - 0.7, fp)
     in_facade = in_facade * vertical
     left, right = (spacing - width) * 0.5, (spacing + width) * 0.5
-    glass = pulse_coverage(ur, spacing, left, right, fp) * pulse_coverage(z, floor_h, sill, sill + height, fp)
-    outer = (pulse_coverage(ur, spacing, left - frame, right + frame, fp)
-             * pulse_coverage(z, floor_h, sill - frame, sill + height + frame, fp))
-    glass = glass * in_facade
+    inner_outer = torch.tensor([[0.0], [frame]])  # row 0: the glass, row 1: glass plus frame
+    across = pulse_coverage(ur, spacing, left - inner_outer, right + inner_outer, fp)  # (2, n)
+    up = pulse_coverage(z, floor_h, sill - inner_outer, sill + height + inner_outer, fp)
+    glass = across[0] * up[0] * in_facade
+    outer = across[1] * up[1]
     framing = (outer * in_facade - glass).clamp_(min=0.0)
     pane = hash01(torch.floor(ur / spacing), torch.floor(z / floor_h), s.seed)  # lit, curtained or dark
     brightness = 1.0 + (pane * 1.6 - 0.8) * fade(fp, spacing)
     rise = ((z - torch.floor(z / floor_h) * floor_h - sill) / height).clamp_(0.0, 1.0)  # sky reflection
-    glass_color = s.color_b * (brightness * (0.75 + 0.5 * rise) * (1.0 + 0.15 * detail))[:, None]
+    glass_color = s.color_b * (brightness * (0.7 + 0.6 * rise) * (1.0 + 0.3 * detail))[:, None]
     frame_color = torch.where((s.seed > 0.5)[:, None], _FRAME_LIGHT, _FRAME_DARK)
     return _lerp(_lerp(wall, glass_color, glass), frame_color, framing)
 
@@ -308,7 +316,7 @@ def shade_facades(s: Surface, material: torch.Tensor) -> torch.Tensor:
     u, v, face_w, w = _face_coords(s)
     fp = s.footprint
     uv = torch.stack([u, v + w * 0.37], 1)  # the face's depth decorrelates parallel faces
-    detail = fbm(uv, fp, 1.0, 7, gain=0.7, offset=s.seed)
+    detail = fbm(uv, fp, 1.0, 7, gain=0.8, offset=s.seed)
     coarse = fbm(uv, fp, 0.12, 3, offset=s.seed + 0.5)
     wall = torch.empty(len(u), 3)
     for m, a, b in _runs(material):
@@ -324,9 +332,10 @@ def shade_stone_wall(s: Surface) -> torch.Tensor:
     block_w, block_h = s.param(0), s.param(1)
     row = torch.floor(v / block_h)
     us = u + torch.remainder(row, 2.0) * block_w * 0.5
-    joint = _union(pulse_coverage(us, block_w, 0.0, 0.02, fp), pulse_coverage(v, block_h, 0.0, 0.02, fp))
+    joints = pulse_coverage(torch.stack([us, v]), torch.stack([block_w, block_h]), 0.0, 0.02, fp)
+    joint = _union(joints[0], joints[1])
     tint = 1.0 + (hash01(row, torch.floor(us / block_w), s.seed) - 0.5) * 0.5 * fade(fp, block_h)
-    grain = 1.0 + 0.22 * fbm(torch.stack([u, v + w * 0.37], 1), fp, 1.5, 6, gain=0.7, offset=s.seed)
+    grain = 1.0 + 0.3 * fbm(torch.stack([u, v + w * 0.37], 1), fp, 1.5, 6, gain=0.8, offset=s.seed)
     return s.color_a * (tint * grain * (1 - 0.5 * joint))[:, None]
 
 
@@ -334,8 +343,8 @@ def shade_car(s: Surface, cabin: bool) -> torch.Tensor:
     """Albedo of car bodies (paint, moulding, door gaps) and cabins (windows between pillars)."""
     u, v, face_w, w = _face_coords(s)
     fp = s.footprint
-    detail = fbm(torch.stack([u, v + w * 0.37], 1), fp, 3.0, 5, gain=0.7, offset=s.seed)
-    paint = s.color_a * (1.0 + 0.12 * detail)[:, None]
+    detail = fbm(torch.stack([u, v + w * 0.37], 1), fp, 2.0, 6, gain=0.8, offset=s.seed)
+    paint = s.color_a * (1.0 + 0.2 * detail)[:, None]
     vertical = s.normal[:, 2].abs() < 0.5
     if not cabin:
         trim = interval_coverage(v, 0.52, 0.6, fp)
@@ -368,13 +377,13 @@ def shade_round(s: Surface, material: Material) -> torch.Tensor:
     """Albedo of poles (metal), trunks (bark), tyres and tree crowns (foliage)."""
     if material == Material.METAL:
         foot = interval_coverage(s.p[:, 2], 0.0, 0.35, s.footprint)  # a darker base
-        return s.color_a * ((1.0 + 0.15 * _triplanar(s, (1.0, 1.0, 0.3), 2.0, 5)) * (1 - 0.5 * foot))[:, None]
+        return s.color_a * ((1.0 + 0.25 * _triplanar(s, (1.0, 1.0, 0.3), 2.0, 5, gain=0.8)) * (1 - 0.5 * foot))[:, None]
     if material == Material.BARK:
         return s.color_a * (1.0 + 0.4 * _triplanar(s, (1.0, 1.0, 0.25), 3.0, 5, gain=0.7))[:, None]
     if material == Material.TYRE:
         return s.color_a * (1.0 + 0.3 * _triplanar(s, (1.0, 1.0, 1.0), 4.0, 4))[:, None]
-    leaves = _triplanar(s, (1.0, 1.0, 1.0), 1.5, 6, gain=0.75)  # clumps of light and dark leaves
-    return _lerp(s.color_a, s.color_b, (0.5 + 0.45 * leaves).clamp_(0.0, 1.0)) * (1.0 + 0.15 * leaves)[:, None]
+    leaves = _triplanar(s, (1.0, 1.0, 1.0), 1.5, 6, gain=0.85)  # clumps of light and dark leaves
+    return _lerp(s.color_a, s.color_b, (0.5 + 0.6 * leaves).clamp_(0.0, 1.0)) * (1.0 + 0.25 * leaves)[:, None]
 
 
 def _nearest_line_offset(x: torch.Tensor, lines: torch.Tensor) -> torch.Tensor:
@@ -387,49 +396,50 @@ def _nearest_line_offset(x: torch.Tensor, lines: torch.Tensor) -> torch.Tensor:
 def shade_ground(world: World, lines: tuple, colors: torch.Tensor, p: torch.Tensor, fp: torch.Tensor) -> torch.Tensor:
     """Albedo of the ground plane: asphalt with lane markings and crossings, sidewalk slabs, lots.
 
+    Patterns that exist for both street directions are evaluated as ``(2, n)`` stacks: row 0
+    for the north-south streets (offset ``ox`` across them), row 1 for the east-west ones.
+
     Args:
         lines: ``(x_lines, y_lines)`` float32 tensors. colors: ``(5, 3)`` ground albedos.
         p: ``(n, 3)`` points on the ground. fp: ``(n,)`` footprints.
     """
     grid = world.grid
-    x, y = p[:, 0], p[:, 1]
-    ox = _nearest_line_offset(x, lines[0])  # across the north-south streets
-    oy = _nearest_line_offset(y, lines[1])  # across the east-west streets
-    ax, ay = ox.abs(), oy.abs()
+    xy = p[:, :2].T  # (2, n)
+    across = torch.stack([_nearest_line_offset(xy[0], lines[0]), _nearest_line_offset(xy[1], lines[1])])
+    dist = across.abs()
     rh, walk = grid.road_half_width, grid.road_half_width + grid.sidewalk_width
     uv = p[:, :2]
-    detail = fbm(uv, fp, 2.0, 6, gain=0.75, offset=world.texture_seed)
+    detail = fbm(uv, fp, 1.5, 6, gain=0.85, offset=world.texture_seed)
     coarse = fbm(uv, fp, 0.08, 5, gain=0.6, offset=world.texture_seed + 0.21)
 
-    in_x_road, in_y_road = interval_coverage(ax, -1.0, rh, fp), interval_coverage(ay, -1.0, rh, fp)
-    road = torch.maximum(in_x_road, in_y_road)
-    paved = torch.maximum(interval_coverage(ax, -1.0, walk, fp), interval_coverage(ay, -1.0, walk, fp))
+    in_road = interval_coverage(dist, -1.0, rh, fp)  # (2, n): inside the NS / EW street's road
+    road = torch.maximum(in_road[0], in_road[1])
+    in_paved = interval_coverage(dist, -1.0, walk, fp)
+    paved = torch.maximum(in_paved[0], in_paved[1])
 
     # Asphalt, with repaired patches, and lane markings away from the intersections.
     patches = ((coarse - 0.5) * 4.0).clamp_(0.0, 1.0)
-    asphalt = colors[0] * (1.0 + 0.25 * detail + 0.12 * coarse - 0.15 * patches)[:, None]
+    asphalt = colors[0] * (1.0 + 0.35 * detail + 0.15 * coarse - 0.2 * patches)[:, None]
     line_w = 0.15
-    centre_x = interval_coverage(ox, -line_w / 2, line_w / 2, fp) * pulse_coverage(y, 9.0, 0.0, 3.0, fp)
-    centre_y = interval_coverage(oy, -line_w / 2, line_w / 2, fp) * pulse_coverage(x, 9.0, 0.0, 3.0, fp)
-    edge_x = interval_coverage(ax, rh - 0.45, rh - 0.3, fp)
-    edge_y = interval_coverage(ay, rh - 0.45, rh - 0.3, fp)
-    zebra_x = (pulse_coverage(ox, 1.1, 0.0, 0.55, fp) * interval_coverage(ax, -1.0, rh - 0.6, fp)
-               * interval_coverage(ay, rh + 0.8, rh + 3.8, fp))
-    zebra_y = (pulse_coverage(oy, 1.1, 0.0, 0.55, fp) * interval_coverage(ay, -1.0, rh - 0.6, fp)
-               * interval_coverage(ax, rh + 0.8, rh + 3.8, fp))
-    marking = torch.maximum((centre_x + edge_x) * (1 - in_y_road) + zebra_x,
-                            (centre_y + edge_y) * (1 - in_x_road) + zebra_y).clamp_(0.0, 1.0)
+    dashes = pulse_coverage(xy.flip(0), 9.0, 0.0, 3.0, fp)  # along each street: y for NS, x for EW
+    centre = interval_coverage(across, -line_w / 2, line_w / 2, fp) * dashes
+    edge = interval_coverage(dist, rh - 0.45, rh - 0.3, fp)
+    stripes = pulse_coverage(across, 1.1, 0.0, 0.55, fp) * interval_coverage(dist, -1.0, rh - 0.6, fp)
+    approach = interval_coverage(dist, rh + 0.8, rh + 3.8, fp).flip(0)  # just before the crossing street
+    marking = (centre + edge) * (1 - in_road.flip(0)) + stripes * approach
+    marking = torch.maximum(marking[0], marking[1]).clamp_(0.0, 1.0)
     asphalt = _lerp(asphalt, colors[4] * (0.9 + 0.1 * detail)[:, None], marking)
 
     # Sidewalk: 0.6 m slabs with grout and a tint per slab.
     slab = 0.6
-    grout = _union(pulse_coverage(x, slab, 0.0, 0.02, fp), pulse_coverage(y, slab, 0.0, 0.02, fp))
-    tint = 1.0 + (hash01(torch.floor(x / slab), torch.floor(y / slab), world.texture_seed) - 0.5) * 0.3 * fade(fp, slab)
-    paving = colors[1] * (tint * (1.0 + 0.15 * detail) * (1 - 0.45 * grout))[:, None]
+    grout = pulse_coverage(xy, slab, 0.0, 0.02, fp)
+    cells = torch.floor(xy / slab)
+    tint = 1.0 + (hash01(cells[0], cells[1], world.texture_seed) - 0.5) * 0.3 * fade(fp, slab)
+    paving = colors[1] * (tint * (1.0 + 0.25 * detail) * (1 - 0.45 * _union(grout[0], grout[1])))[:, None]
 
     # Lots: grass, turning to dirt where the coarse noise is low.
     dirt = ((0.3 - coarse) * 1.25).clamp_(0.0, 1.0)
-    grass = _lerp(colors[2].expand_as(p), colors[3].expand_as(p), dirt) * (1.0 + 0.35 * detail)[:, None]
+    grass = _lerp(colors[2].expand_as(p), colors[3].expand_as(p), dirt) * (1.0 + 0.45 * detail)[:, None]
     return _lerp(_lerp(grass, paving, paved), asphalt, road)
 
 
