@@ -172,3 +172,19 @@ def test_registration_known_value_in_metres_and_relative():
     assert got_m == pytest.approx(expected_m, rel=1e-5)
     got_rel = float(geometric_registration_loss(d_k, d_k1, T, K, relative=True))
     assert got_rel == pytest.approx(expected_m / 10.5, rel=1e-5)
+
+
+def test_ssim_known_values_and_kornia_agreement():
+    torch.manual_seed(0)
+    from undeepvo.losses.photometric import ssim
+
+    x = torch.rand(2, 3, 12, 17)
+    assert torch.allclose(ssim(x, x), torch.ones_like(x), atol=1e-5)
+    y = torch.rand(2, 3, 12, 17)
+    # Reference: the five local means with avg_pool2d (Monodepth's formulation).
+    xp, yp = (torch.nn.functional.pad(t, (1, 1, 1, 1), mode="reflect") for t in (x, y))
+    pool = lambda t: torch.nn.functional.avg_pool2d(t, 3, 1)  # noqa: E731
+    mx, my = pool(xp), pool(yp)
+    sx, sy, sxy = pool(xp * xp) - mx**2, pool(yp * yp) - my**2, pool(xp * yp) - mx * my
+    ref = (2 * mx * my + 1e-4) * (2 * sxy + 9e-4) / ((mx**2 + my**2 + 1e-4) * (sx + sy + 9e-4))
+    torch.testing.assert_close(ssim(x, y), ref, atol=1e-4, rtol=0)

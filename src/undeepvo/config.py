@@ -33,7 +33,11 @@ DEFAULT_CONFIG: dict = {
         "num_workers": 0,
     },
     "model": {
-        "width": 1.0,  # channel multiplier of both networks (1.0 = the paper)
+        "width": 1.0,  # channel multiplier of the depth network (1.0 = the paper)
+        # Channel multiplier of the pose network; None: same as "width". The pose network is cheap
+        # (a 6-channel input, 1/128 resolution at the end), and a thin first layer starves it of
+        # motion cues, so small presets keep it wider than the depth network.
+        "pose_width": None,
         "min_depth": 0.5,  # metres; depth = min * (max/min) ** sigmoid(x), see models/depth_net.py
         "max_depth": 100.0,
         "translation_scale": 0.1,  # pose output scaling (metres, radians per unit of raw output)

@@ -11,7 +11,8 @@ def build_models(config: dict) -> tuple[DepthNet, PoseNet]:
     size = tuple(config["data"]["size"])
     m = config["model"]
     depth_net = DepthNet(size, width=m["width"], min_depth=m["min_depth"], max_depth=m["max_depth"])
+    pose_width = m["width"] if m.get("pose_width") is None else m["pose_width"]
     pose_net = PoseNet(
-        size, width=m["width"], translation_scale=m["translation_scale"], rotation_scale=m["rotation_scale"]
+        size, width=pose_width, translation_scale=m["translation_scale"], rotation_scale=m["rotation_scale"]
     )
     return depth_net, pose_net

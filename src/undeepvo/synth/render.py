@@ -37,9 +37,12 @@ from undeepvo.synth.world import APP_COLOR_A, APP_COLOR_B, APP_MATERIAL, APP_PAR
 TILE = 8  # screen tile side in pixels for binning
 NEAR_M = 0.05  # near plane for binning; nothing in the world comes this close to a camera
 CULL_DISTANCE_M = 110.0  # beyond the 80 m depth cap, so pop-in only ever happens there
-# Display encoding: values are the square root of linear radiance (gamma 1/2, close to sRGB's
-# 1/2.2 and much cheaper); a fixed per-pixel map keeps brightness constancy.
 COS_FLOOR = 0.2  # grazing-angle limit of the footprint stretch (a crude anisotropic filter)
+# Width (in pixel footprints) of the box filter on sharp patterns (window frames, stripes,
+# joints). A little wider than one pixel, like real optics: resampling during warping then
+# reproduces edges much better, while the edge's integrated gradient (what a wrong depth
+# misaligns) stays the same.
+EDGE_FILTER_PX = 1.75
 _NO_HIT = (0x7F800000 << 32) | 0xFFFFFFFF  # key of (t = +inf, primitive = none)
 
 # ---------------------------------------------------------------------------------------------
@@ -76,25 +79,30 @@ def _hash_table() -> torch.Tensor:
 
 
 @functools.lru_cache(maxsize=64)
-def _octave_matrix(base_frequency: float, octaves: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Maps ``[u, v, offset, 1]`` to the noise-table coordinates (in periods) of every octave.
-
-    Octaves double in frequency, are rotated by the golden angle so their lattices do not line
-    up, and shifted so they are independent.
+def _octaves(base_frequency: float, octaves: int, gain: float):
+    """Constant tensors of a noise spectrum (cached).
 
     Returns:
-        ``(M (4, 2 * octaves), freq (octaves,))``.
+        ``(M (2, 2O), shift (2O,), seed_dir (2O,), freq4 (O,), amp (O,), norm)``: table
+        coordinates (in periods) of octave ``k`` are columns ``2k, 2k+1`` of
+        ``uv @ M + shift + offset * seed_dir``. Octaves double in frequency, are rotated by the
+        golden angle so their lattices do not line up, and shifted to be independent.
+        ``freq4 = 4 * frequency`` feeds the fade weights; ``norm`` makes the sum unit-variance.
     """
-    M = torch.zeros(4, 2 * octaves, dtype=torch.float64)
+    M = torch.zeros(2, 2 * octaves, dtype=torch.float64)
+    shift = torch.zeros(2 * octaves, dtype=torch.float64)
+    seed_dir = torch.zeros(2 * octaves, dtype=torch.float64)
     freq = base_frequency * 2.0 ** torch.arange(octaves, dtype=torch.float64)
     for k in range(octaves):
         scale = freq[k] / _NOISE_CELLS  # periods per metre
         c, s = math.cos(k * _GOLDEN_ANGLE), math.sin(k * _GOLDEN_ANGLE)
         M[0, 2 * k], M[1, 2 * k] = c * scale, -s * scale
         M[0, 2 * k + 1], M[1, 2 * k + 1] = s * scale, c * scale
-        M[2, 2 * k], M[2, 2 * k + 1] = 1.0, 0.61  # per-object offset, in periods
-        M[3, 2 * k], M[3, 2 * k + 1] = (k * 0.2713) % 1.0, (k * 0.4619) % 1.0
-    return M.float(), freq.float()
+        shift[2 * k], shift[2 * k + 1] = (k * 0.2713) % 1.0, (k * 0.4619) % 1.0
+        seed_dir[2 * k], seed_dir[2 * k + 1] = 1.0, 0.61
+    amp = gain ** torch.arange(octaves, dtype=torch.float64)
+    norm = float(amp.square().sum().sqrt())
+    return M.float(), shift.float(), seed_dir.float(), (4.0 * freq).float(), amp.float(), norm
 
 
 def fbm(uv: torch.Tensor, footprint: torch.Tensor, base_frequency: float, octaves: int, gain: float = 0.55,
@@ -118,18 +126,19 @@ def fbm(uv: torch.Tensor, footprint: torch.Tensor, base_frequency: float, octave
     n = uv.shape[0]
     if n == 0:
         return uv.new_zeros(0)
-    M, freq = _octave_matrix(float(base_frequency), int(octaves))
-    live = int((freq * float(footprint.min()) < 0.5).sum())  # octaves some point still resolves
+    M, shift, seed_dir, freq4, amp, norm = _octaves(float(base_frequency), int(octaves), float(gain))
+    live = int((freq4 * float(footprint.min()) < 2.0).sum())  # octaves some point still resolves
     if live == 0:
         return uv.new_zeros(n)
-    offset = torch.as_tensor(offset, dtype=torch.float32).expand(n)
-    coords = torch.cat([uv, offset[:, None], uv.new_ones(n, 1)], 1) @ M[:, : 2 * live]  # (n, 2 * live)
-    grid = torch.frac(coords).view(1, n, live, 2)
+    cols = 2 * live
+    if isinstance(offset, torch.Tensor):
+        coords = torch.addmm(shift[:cols], uv, M[:, :cols]).addcmul_(offset[:, None], seed_dir[:cols])
+    else:
+        coords = torch.addmm(shift[:cols] + offset * seed_dir[:cols], uv, M[:, :cols])
+    grid = coords.frac_().view(1, n, live, 2)
     samples = F.grid_sample(noise_table(), grid, mode="bilinear", align_corners=True)[0, 0]  # (n, live)
-    amp = gain ** torch.arange(live, dtype=torch.float32)
-    weight = (2.0 - footprint[:, None] * (4.0 * freq[:live])).clamp_(0.0, 1.0) * amp
-    norm = math.sqrt(sum(gain ** (2 * i) for i in range(octaves)))
-    return (samples * weight).sum(1) / norm
+    weight = (2.0 - footprint[:, None] * freq4[:live]).clamp_(0.0, 1.0).mul_(amp[:live] / norm)
+    return (samples * weight).sum(1)
 
 
 def fade(footprint: torch.Tensor, feature_size) -> torch.Tensor:
@@ -151,24 +160,27 @@ def interval_coverage(x: torch.Tensor, a, b, width: torch.Tensor) -> torch.Tenso
 def pulse_coverage(x: torch.Tensor, period, start, stop, width: torch.Tensor) -> torch.Tensor:
     """Box-filtered periodic pulses: the footprint's coverage by ``[start + kP, stop + kP)``.
 
-    Exact for any footprint (the pulse train's integral is evaluated at both ends of the
-    footprint), so the pattern fades smoothly to its duty cycle ``(stop - start) / period`` when
-    it gets too fine. All arguments broadcast together (floats or tensors), which lets a caller
-    evaluate several patterns in one call, e.g. ``x`` of shape ``(2, n)`` for two coordinates.
+    Exact for any footprint, so the pattern fades smoothly to its duty cycle when it gets too
+    fine. In units of periods the pulse train's integral is ``F(z) = duty z + g(frac(z))`` with
+    ``g(f) = clamp(f - start, 0, duty) - duty f`` periodic, so the coverage of ``[y - h, y + h]``
+    is ``duty + (g(frac(y + h)) - g(frac(y - h))) / 2h``.
+
+    All arguments broadcast together (floats or tensors), which lets a caller evaluate several
+    patterns in one call, e.g. ``x`` of shape ``(2, n)`` for two coordinates.
 
     Returns:
         Coverage in [0, 1], with the broadcast shape of the arguments.
     """
-    y = x / period  # in periods
+    y = x / period
     y = y - torch.floor(y)  # small arguments keep float32 precise far from the origin
     half = width / (2 * period)
     s, duty = start / period, (stop - start) / period
-    hi, lo, s, duty = torch.broadcast_tensors(y + half, y - half, torch.as_tensor(s), torch.as_tensor(duty))
-    ends = torch.stack([hi, lo])  # (2, ...): both ends of the footprint
-    k = torch.floor(ends)
-    integral = k * duty + (ends - k - s).clamp_(min=0.0)
-    integral = integral - (integral - k * duty - duty).clamp_(min=0.0)  # min(., k * duty + duty)
-    return ((integral[0] - integral[1]) / (2 * half)).clamp_(0.0, 1.0)
+    shape = torch.broadcast_shapes(y.shape, half.shape, *(t.shape for t in (s, duty) if isinstance(t, torch.Tensor)))
+    f = torch.stack([(y + half).expand(shape), (y - half).expand(shape)])  # both ends of the footprint
+    f = f - torch.floor(f)
+    g = (f - s).clamp_(min=0.0)
+    g = (g.clamp_(max=duty) if isinstance(duty, float) else torch.minimum(g, duty)) - f * duty
+    return ((g[0] - g[1]) / (2 * half) + duty).clamp_(0.0, 1.0)
 
 
 def hash01(a: torch.Tensor, b: torch.Tensor, seed: torch.Tensor | float = 0.0) -> torch.Tensor:
@@ -249,15 +261,17 @@ def _union(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 _MORTAR = torch.tensor([0.72, 0.7, 0.66])
 _BRICK_PERIODS = torch.tensor([[0.24], [0.08]])  # brick length, course height (metres)
+_GLASS_AND_FRAME = torch.tensor([[0.0], [0.08]])  # window outline offsets: the glass, the frame (metres)
 _FRAME_DARK = torch.tensor([0.2, 0.19, 0.18])
 _FRAME_LIGHT = torch.tensor([0.85, 0.84, 0.8])
 
 
 def _brick_wall(s: Surface, u, v, fp, detail, coarse):
+    ew = fp * EDGE_FILTER_PX
     brick_len, brick_h, mortar = 0.24, 0.08, 0.014
     row = torch.floor(v / brick_h)
     us = u + torch.remainder(row, 2.0) * (brick_len / 2)  # running bond
-    joints = pulse_coverage(torch.stack([us, v]), _BRICK_PERIODS, 0.0, mortar, fp)  # (2, n)
+    joints = pulse_coverage(torch.stack([us, v]), _BRICK_PERIODS, 0.0, mortar, ew)  # (2, n)
     in_mortar = _union(joints[0], joints[1])
     tint = 1.0 + (hash01(row, torch.floor(us / brick_len), s.seed) - 0.5) * 0.45 * fade(fp, brick_h)
     weather = 1.0 + 0.15 * coarse
@@ -266,14 +280,16 @@ def _brick_wall(s: Surface, u, v, fp, detail, coarse):
 
 
 def _plaster_wall(s: Surface, u, v, fp, detail, coarse):
-    cornice = pulse_coverage(v, s.param(0), 0.0, 0.22, fp)  # a ledge at every floor
+    ew = fp * EDGE_FILTER_PX
+    cornice = pulse_coverage(v, s.param(0), 0.0, 0.22, ew)  # a ledge at every floor
     shade = (1.0 + 0.3 * detail + 0.15 * coarse) * (1.0 - 0.3 * cornice)
     return s.color_a * shade[:, None]
 
 
 def _panel_wall(s: Surface, u, v, fp, detail, coarse):
+    ew = fp * EDGE_FILTER_PX
     panel_w, panel_h = s.param(1), s.param(0) / 2
-    joints = pulse_coverage(torch.stack([u, v]), torch.stack([panel_w, panel_h]), 0.0, 0.03, fp)
+    joints = pulse_coverage(torch.stack([u, v]), torch.stack([panel_w, panel_h]), 0.0, 0.03, ew)
     joint = _union(joints[0], joints[1])
     cell = hash01(torch.floor(u / panel_w), torch.floor(v / panel_h), s.seed)
     tint = 1.0 + (cell - 0.5) * 0.25 * fade(fp, panel_h)
@@ -285,17 +301,18 @@ _WALLS = {Material.BRICK: _brick_wall, Material.PLASTER: _plaster_wall, Material
 
 def _with_windows(s: Surface, wall, u, face_w, z, fp, detail):
     """Overlay framed windows, one row per floor, on the vertical faces of a facade."""
+    ew = fp * EDGE_FILTER_PX
     floor_h, spacing, width, height = (s.param(i) for i in range(4))
     n_cols = torch.floor(face_w / spacing)
     ur = u - (face_w - n_cols * spacing) * 0.5  # centre the window columns on the face
-    sill, frame = 0.9, 0.08
+    sill = 0.9
     vertical = s.normal[:, 2].abs() < 0.5
-    in_facade = interval_coverage(ur, 0.0, n_cols * spacing, fp) * interval_coverage(z, 0.0, s.hi[:, 2] - 0.7, fp)
+    in_facade = interval_coverage(ur, 0.0, n_cols * spacing, ew) * interval_coverage(z, 0.0, s.hi[:, 2] - 0.7, ew)
     in_facade = in_facade * vertical
     left, right = (spacing - width) * 0.5, (spacing + width) * 0.5
-    inner_outer = torch.tensor([[0.0], [frame]])  # row 0: the glass, row 1: glass plus frame
-    across = pulse_coverage(ur, spacing, left - inner_outer, right + inner_outer, fp)  # (2, n)
-    up = pulse_coverage(z, floor_h, sill - inner_outer, sill + height + inner_outer, fp)
+    inner_outer = _GLASS_AND_FRAME  # row 0: the glass, row 1: glass plus frame
+    across = pulse_coverage(ur, spacing, left - inner_outer, right + inner_outer, ew)  # (2, n)
+    up = pulse_coverage(z, floor_h, sill - inner_outer, sill + height + inner_outer, ew)
     glass = across[0] * up[0] * in_facade
     outer = across[1] * up[1]
     framing = (outer * in_facade - glass).clamp_(min=0.0)
@@ -316,7 +333,7 @@ def shade_facades(s: Surface, material: torch.Tensor) -> torch.Tensor:
     u, v, face_w, w = _face_coords(s)
     fp = s.footprint
     uv = torch.stack([u, v + w * 0.37], 1)  # the face's depth decorrelates parallel faces
-    detail = fbm(uv, fp, 1.0, 7, gain=0.8, offset=s.seed)
+    detail = fbm(uv, fp, 1.0, 6, gain=0.8, offset=s.seed)
     coarse = fbm(uv, fp, 0.12, 3, offset=s.seed + 0.5)
     wall = torch.empty(len(u), 3)
     for m, a, b in _runs(material):
@@ -329,10 +346,11 @@ def shade_stone_wall(s: Surface) -> torch.Tensor:
     """Albedo of garden walls: stone blocks in running bond with joints."""
     u, v, _, w = _face_coords(s)
     fp = s.footprint
+    ew = fp * EDGE_FILTER_PX
     block_w, block_h = s.param(0), s.param(1)
     row = torch.floor(v / block_h)
     us = u + torch.remainder(row, 2.0) * block_w * 0.5
-    joints = pulse_coverage(torch.stack([us, v]), torch.stack([block_w, block_h]), 0.0, 0.02, fp)
+    joints = pulse_coverage(torch.stack([us, v]), torch.stack([block_w, block_h]), 0.0, 0.02, ew)
     joint = _union(joints[0], joints[1])
     tint = 1.0 + (hash01(row, torch.floor(us / block_w), s.seed) - 0.5) * 0.5 * fade(fp, block_h)
     grain = 1.0 + 0.3 * fbm(torch.stack([u, v + w * 0.37], 1), fp, 1.5, 6, gain=0.8, offset=s.seed)
@@ -343,25 +361,31 @@ def shade_car(s: Surface, cabin: bool) -> torch.Tensor:
     """Albedo of car bodies (paint, moulding, door gaps) and cabins (windows between pillars)."""
     u, v, face_w, w = _face_coords(s)
     fp = s.footprint
-    detail = fbm(torch.stack([u, v + w * 0.37], 1), fp, 2.0, 6, gain=0.8, offset=s.seed)
+    ew = fp * EDGE_FILTER_PX
+    detail = fbm(torch.stack([u, v + w * 0.37], 1), fp, 2.0, 5, gain=0.8, offset=s.seed)
     paint = s.color_a * (1.0 + 0.2 * detail)[:, None]
     vertical = s.normal[:, 2].abs() < 0.5
     if not cabin:
-        trim = interval_coverage(v, 0.52, 0.6, fp)
-        gaps = pulse_coverage(u, 1.15, 0.0, 0.025, fp) * interval_coverage(u, 0.8, face_w - 0.8, fp)
-        sill = interval_coverage(v, 0.3, 0.4, fp)  # dark rocker panel above the ground gap
+        trim = interval_coverage(v, 0.52, 0.6, ew)
+        gaps = pulse_coverage(u, 1.15, 0.0, 0.025, ew) * interval_coverage(u, 0.8, face_w - 0.8, ew)
+        sill = interval_coverage(v, 0.3, 0.4, ew)  # dark rocker panel above the ground gap
         return paint * (1 - (0.55 * trim + 0.6 * gaps + 0.4 * sill).clamp_(max=0.8) * vertical)[:, None]
-    band = interval_coverage(v, s.lo[:, 2] + 0.06, s.hi[:, 2] - 0.05, fp)
+    band = interval_coverage(v, s.lo[:, 2] + 0.06, s.hi[:, 2] - 0.05, ew)
     mid = face_w * 0.5
-    pillars = (interval_coverage(u, 0.0, 0.12, fp) + interval_coverage(u, face_w - 0.12, face_w, fp)
-               + interval_coverage(u, mid - 0.06, mid + 0.06, fp)).clamp_(max=1.0)
+    pillars = (interval_coverage(u, 0.0, 0.12, ew) + interval_coverage(u, face_w - 0.12, face_w, ew)
+               + interval_coverage(u, mid - 0.06, mid + 0.06, ew)).clamp_(max=1.0)
     glass = s.color_b * (1.0 + 0.5 * detail)[:, None]
     return _lerp(paint, glass, band * (1 - pillars) * vertical)
 
 
+@functools.lru_cache(maxsize=32)
+def _as_tensor(values: tuple) -> torch.Tensor:
+    return torch.tensor(values, dtype=torch.float32)
+
+
 def _triplanar(s: Surface, scale: tuple, base_frequency: float, octaves: int, gain: float = 0.55) -> torch.Tensor:
     """Noise on curved surfaces: planar projections blended by the squared normal components."""
-    p = s.p * torch.tensor(scale)
+    p = s.p * _as_tensor(scale)
     weights = s.normal**2
     out = torch.zeros_like(s.footprint)
     for axis, (a, b) in enumerate(((1, 2), (0, 2), (0, 1))):
@@ -376,13 +400,13 @@ def _triplanar(s: Surface, scale: tuple, base_frequency: float, octaves: int, ga
 def shade_round(s: Surface, material: Material) -> torch.Tensor:
     """Albedo of poles (metal), trunks (bark), tyres and tree crowns (foliage)."""
     if material == Material.METAL:
-        foot = interval_coverage(s.p[:, 2], 0.0, 0.35, s.footprint)  # a darker base
+        foot = interval_coverage(s.p[:, 2], 0.0, 0.35, s.footprint * EDGE_FILTER_PX)  # a darker base
         return s.color_a * ((1.0 + 0.25 * _triplanar(s, (1.0, 1.0, 0.3), 2.0, 5, gain=0.8)) * (1 - 0.5 * foot))[:, None]
     if material == Material.BARK:
-        return s.color_a * (1.0 + 0.4 * _triplanar(s, (1.0, 1.0, 0.25), 3.0, 5, gain=0.7))[:, None]
+        return s.color_a * (1.0 + 0.4 * _triplanar(s, (1.0, 1.0, 0.25), 3.0, 4, gain=0.7))[:, None]
     if material == Material.TYRE:
         return s.color_a * (1.0 + 0.3 * _triplanar(s, (1.0, 1.0, 1.0), 4.0, 4))[:, None]
-    leaves = _triplanar(s, (1.0, 1.0, 1.0), 1.5, 6, gain=0.85)  # clumps of light and dark leaves
+    leaves = _triplanar(s, (1.0, 1.0, 1.0), 1.5, 5, gain=0.85)  # clumps of light and dark leaves
     return _lerp(s.color_a, s.color_b, (0.5 + 0.6 * leaves).clamp_(0.0, 1.0)) * (1.0 + 0.25 * leaves)[:, None]
 
 
@@ -396,45 +420,48 @@ def _nearest_line_offset(x: torch.Tensor, lines: torch.Tensor) -> torch.Tensor:
 def shade_ground(world: World, lines: tuple, colors: torch.Tensor, p: torch.Tensor, fp: torch.Tensor) -> torch.Tensor:
     """Albedo of the ground plane: asphalt with lane markings and crossings, sidewalk slabs, lots.
 
-    Patterns that exist for both street directions are evaluated as ``(2, n)`` stacks: row 0
-    for the north-south streets (offset ``ox`` across them), row 1 for the east-west ones.
+    Street patterns are evaluated for the nearest street only (``across`` it, ``along`` it), with
+    the distance to the crossing street to suppress lane lines inside intersections and place
+    the zebra crossings before them. This is exact: wherever the two streets' patterns could
+    both matter, the point is inside both roads, where neither draws lines.
 
     Args:
         lines: ``(x_lines, y_lines)`` float32 tensors. colors: ``(5, 3)`` ground albedos.
         p: ``(n, 3)`` points on the ground. fp: ``(n,)`` footprints.
     """
     grid = world.grid
-    xy = p[:, :2].T  # (2, n)
-    across = torch.stack([_nearest_line_offset(xy[0], lines[0]), _nearest_line_offset(xy[1], lines[1])])
+    x, y = p[:, 0], p[:, 1]
+    ox = _nearest_line_offset(x, lines[0])  # across the nearest north-south street
+    oy = _nearest_line_offset(y, lines[1])  # across the nearest east-west street
+    on_ns_street = ox.abs() < oy.abs()
+    across = torch.where(on_ns_street, ox, oy)
+    along = torch.where(on_ns_street, y, x)
     dist = across.abs()
+    to_crossing = torch.where(on_ns_street, oy, ox).abs()
     rh, walk = grid.road_half_width, grid.road_half_width + grid.sidewalk_width
+    ew = fp * EDGE_FILTER_PX
     uv = p[:, :2]
-    detail = fbm(uv, fp, 1.5, 6, gain=0.85, offset=world.texture_seed)
-    coarse = fbm(uv, fp, 0.08, 5, gain=0.6, offset=world.texture_seed + 0.21)
+    detail = fbm(uv, fp, 1.5, 5, gain=0.85, offset=world.texture_seed)
+    coarse = fbm(uv, fp, 0.1, 3, gain=0.6, offset=world.texture_seed + 0.21)
 
-    in_road = interval_coverage(dist, -1.0, rh, fp)  # (2, n): inside the NS / EW street's road
-    road = torch.maximum(in_road[0], in_road[1])
-    in_paved = interval_coverage(dist, -1.0, walk, fp)
-    paved = torch.maximum(in_paved[0], in_paved[1])
+    road = interval_coverage(dist, -1.0, rh, ew)
+    paved = interval_coverage(dist, -1.0, walk, ew)
 
     # Asphalt, with repaired patches, and lane markings away from the intersections.
     patches = ((coarse - 0.5) * 4.0).clamp_(0.0, 1.0)
     asphalt = colors[0] * (1.0 + 0.35 * detail + 0.15 * coarse - 0.2 * patches)[:, None]
     line_w = 0.15
-    dashes = pulse_coverage(xy.flip(0), 9.0, 0.0, 3.0, fp)  # along each street: y for NS, x for EW
-    centre = interval_coverage(across, -line_w / 2, line_w / 2, fp) * dashes
-    edge = interval_coverage(dist, rh - 0.45, rh - 0.3, fp)
-    stripes = pulse_coverage(across, 1.1, 0.0, 0.55, fp) * interval_coverage(dist, -1.0, rh - 0.6, fp)
-    approach = interval_coverage(dist, rh + 0.8, rh + 3.8, fp).flip(0)  # just before the crossing street
-    marking = (centre + edge) * (1 - in_road.flip(0)) + stripes * approach
-    marking = torch.maximum(marking[0], marking[1]).clamp_(0.0, 1.0)
+    centre = interval_coverage(across, -line_w / 2, line_w / 2, ew) * pulse_coverage(along, 9.0, 0.0, 3.0, ew)
+    edge = interval_coverage(dist, rh - 0.45, rh - 0.3, ew)
+    zebra = (pulse_coverage(across, 1.1, 0.0, 0.55, ew) * interval_coverage(dist, -1.0, rh - 0.6, ew)
+             * interval_coverage(to_crossing, rh + 0.8, rh + 3.8, ew))
+    marking = ((centre + edge) * (1.0 - interval_coverage(to_crossing, -1.0, rh, ew)) + zebra).clamp_(0.0, 1.0)
     asphalt = _lerp(asphalt, colors[4] * (0.9 + 0.1 * detail)[:, None], marking)
 
     # Sidewalk: 0.6 m slabs with grout and a tint per slab.
     slab = 0.6
-    grout = pulse_coverage(xy, slab, 0.0, 0.02, fp)
-    cells = torch.floor(xy / slab)
-    tint = 1.0 + (hash01(cells[0], cells[1], world.texture_seed) - 0.5) * 0.3 * fade(fp, slab)
+    grout = pulse_coverage(p[:, :2].T, slab, 0.0, 0.02, ew)
+    tint = 1.0 + (hash01(torch.floor(x / slab), torch.floor(y / slab), world.texture_seed) - 0.5) * 0.3 * fade(fp, slab)
     paving = colors[1] * (tint * (1.0 + 0.25 * detail) * (1 - 0.45 * _union(grout[0], grout[1])))[:, None]
 
     # Lots: grass, turning to dirt where the coarse noise is low.
@@ -447,14 +474,13 @@ def shade_sky(world: World, d: torch.Tensor, pixel_angle: float) -> torch.Tensor
     """Sky radiance from unit directions ``d`` ``(n, 3)``: a horizon-to-zenith gradient and clouds."""
     sky = world.sky
     elevation = d[:, 2].clamp(min=0.0)
-    base = _lerp(torch.tensor(sky.horizon, dtype=torch.float32), torch.tensor(sky.zenith, dtype=torch.float32),
-                 elevation.sqrt())
+    base = _lerp(_as_tensor(sky.horizon), _as_tensor(sky.zenith), elevation.sqrt())
     # Clouds live on a virtual plane above the camera at infinity: a function of direction only.
     lift = elevation + 0.04
     q = d[:, :2] / lift[:, None] * sky.cloud_scale
     density = fbm(q, pixel_angle * sky.cloud_scale / lift**2, 0.5, 5, offset=world.texture_seed + 0.35)
     cover = ((density - (1.0 - 2.0 * sky.cloud_cover)) / 1.2).clamp_(0.0, 1.0)
-    cloud = torch.tensor(sky.cloud, dtype=torch.float32) * (0.85 + 0.15 * density.clamp(-1, 1))[:, None]
+    cloud = _as_tensor(sky.cloud) * (0.85 + 0.15 * density.clamp(-1, 1))[:, None]
     return _lerp(base, cloud, cover * 0.9)
 
 
@@ -471,7 +497,10 @@ _FACADES = (Material.BRICK, Material.PLASTER, Material.PANEL)
 
 
 def shade_objects(s: Surface, material: torch.Tensor) -> torch.Tensor:
-    """Albedo ``(n, 3)`` of object surfaces sorted by ``material`` ``(n,)`` (ascending)."""
+    """Albedo ``(n, 3)`` of object surfaces grouped into runs of equal ``material`` ``(n,)``.
+
+    The facade materials (consecutive enum values) must form one block of runs.
+    """
     albedo = torch.empty(len(material), 3)
     facades = [(a, b) for m, a, b in _runs(material) if m in _FACADES]
     if facades:  # contiguous, because the facade materials are consecutive enum values
@@ -523,7 +552,7 @@ def _pixel_rects(bounds: np.ndarray, R: np.ndarray, c: np.ndarray, camera: Camer
     pz = np.where(valid, np.maximum(pts[..., 2], NEAR_M), 1.0)
     u = camera.fx * pts[..., 0] / pz + camera.cx
     v = camera.fy * pts[..., 1] / pz + camera.cy
-    margin = 1.0  # pixels: absorbs rounding differences between this and the float32 ray test
+    margin = 0.05  # pixels: absorbs rounding differences between this float64 bound and the float32 ray test
     big = 1e9
     u0 = np.ceil(np.where(valid, u, big).min(1) - margin)
     u1 = np.floor(np.where(valid, u, -big).max(1) + margin)
@@ -635,6 +664,11 @@ def _from_tiles(x: torch.Tensor, V: int, H: int, W: int) -> torch.Tensor:
     return x.reshape(V, H, W)
 
 
+# Ray classes, sorted so that each is one slice: sky, ground, then objects by (kind, material).
+_SKY, _GROUND, _FIRST_OBJECT = 0, 1, 2
+_N_MATERIALS = len(Material)
+
+
 @dataclass(frozen=True)
 class _SceneTensors:
     """A world's primitives in the forms the renderer needs, built once per world."""
@@ -645,6 +679,7 @@ class _SceneTensors:
     bounds_t: torch.Tensor  # (N, 6) float32
     centres: torch.Tensor  # (N, 3) cylinder axis (z = 0) or sphere centre; zeros for boxes
     kind: torch.Tensor  # (N,) 0 box, 1 cylinder, 2 sphere
+    ray_class: torch.Tensor  # (N + 1,) class of rays hitting each primitive (see _shade); last: none (sky)
     appearance: torch.Tensor  # (N, 12)
     material: torch.Tensor  # (N,) int64
     lines: tuple  # (x_lines, y_lines) float32
@@ -659,15 +694,18 @@ def _scene_tensors(world: World) -> _SceneTensors:
     centres = np.zeros((nb + nc + ns, 3))
     centres[nb : nb + nc, :2] = prims.cylinders[:, :2]
     centres[nb + nc :] = prims.spheres[:, :3]
+    kind = torch.cat([torch.zeros(nb), torch.ones(nc), torch.full((ns,), 2.0)]).long()
+    material = torch.from_numpy(prims.appearance[:, APP_MATERIAL].round().astype(np.int64))
     return _SceneTensors(
         bounds=prims.bounds(),
         n_boxes=nb,
         n_cylinders=nc,
         bounds_t=_f32(prims.bounds()),
         centres=_f32(centres),
-        kind=torch.cat([torch.zeros(nb), torch.ones(nc), torch.full((ns,), 2.0)]).long(),
+        kind=kind,
+        ray_class=torch.cat([_FIRST_OBJECT + kind * _N_MATERIALS + material, torch.tensor([_SKY])]),
         appearance=_f32(prims.appearance),
-        material=torch.from_numpy(prims.appearance[:, APP_MATERIAL].round().astype(np.int64)),
+        material=material,
         lines=(_f32(world.grid.x_lines), _f32(world.grid.y_lines)),
         ground_colors=_f32(world.ground_colors),
         sun=_f32(world.sun_direction),
@@ -723,28 +761,28 @@ def _cast(world: World, scene: _SceneTensors, d_tiles: torch.Tensor, centers: np
     return keys
 
 
-def _object_normals(scene: _SceneTensors, prim: torch.Tensor, p: torch.Tensor, rel_lo: torch.Tensor,
-                    rel_hi: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
-    """Unit outward normals ``(n, 3)`` at hits on primitives ``prim`` ``(n,)``.
+def _box_normals(rel_lo: torch.Tensor, rel_hi: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+    """Outward normals ``(n, 3)`` of the box faces that rays enter: the slab entered last.
 
-    Boxes: the face of the slab the ray enters last (``rel_lo``, ``rel_hi``: box corners minus the
-    ray origin, ``(n, 3)``). Cylinders and spheres: radial from the axis or centre.
+    Args:
+        rel_lo, rel_hi: ``(n, 3)`` box corners minus the ray origins. d: ``(n, 3)`` directions.
     """
     safe = torch.where(d.abs() < 1e-12, 1e-12, d)
     axis = torch.minimum(rel_lo / safe, rel_hi / safe).argmax(1, keepdim=True)
-    box_normal = torch.zeros_like(d).scatter_(1, axis, -torch.sign(safe.gather(1, axis)))
-    kind = scene.kind.index_select(0, prim)
-    radial = p - scene.centres.index_select(0, prim)
-    radial[:, 2] *= (kind == 2).float()  # cylinders: horizontal
-    radial = radial / radial.norm(dim=1, keepdim=True).clamp_(min=1e-9)
-    return torch.where((kind == 0)[:, None], box_normal, radial)
+    return torch.zeros_like(d).scatter_(1, axis, -torch.sign(safe.gather(1, axis)))
+
+
+def _radial_normals(p: torch.Tensor, centres: torch.Tensor, is_cylinder: torch.Tensor) -> torch.Tensor:
+    """Unit normals ``(n, 3)`` of spheres (from the centre) and vertical cylinders (from the axis)."""
+    radial = p - centres
+    radial[:, 2] *= ~is_cylinder
+    return radial / radial.norm(dim=1, keepdim=True).clamp_(min=1e-9)
 
 
 # ---------------------------------------------------------------------------------------------
 # Public API
 # ---------------------------------------------------------------------------------------------
 
-_SKY, _GROUND, _FIRST_MATERIAL = 0, 1, 2  # ray classes, sorted so each is one slice
 
 
 def render_views(world: World, T_world_cams, camera: Camera, exposure=1.0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -781,12 +819,14 @@ def render_views(world: World, T_world_cams, camera: Camera, exposure=1.0) -> tu
         t_obj = (keys >> 32).to(torch.int32).view(torch.float32)
         t_ground = torch.where(d[:, 2] < -1e-9, height / -d[:, 2], torch.inf)
         depth = torch.minimum(t_obj, t_ground)
-        prim = (keys & 0xFFFFFFFF).clamp_(max=len(scene.material) - 1)  # the clamp only touches sky rays
-        ray_class = torch.where(torch.isinf(depth), _SKY,
-                                torch.where(t_ground < t_obj, _GROUND, scene.material[prim] + _FIRST_MATERIAL))
+        # Misses keep the index of the primitive they missed (with t = inf): send them to "none".
+        prim = torch.where(torch.isinf(t_obj), len(scene.material), keys & 0xFFFFFFFF)
+        ray_class = torch.where(t_ground < t_obj, _GROUND, scene.ray_class.index_select(0, prim))
         ray_len = _ray_lengths(camera).repeat(V)
         radiance = _shade(world, scene, d, ray_len, _f32(centers), depth, prim, ray_class, camera)
-        gain = _f32(np.broadcast_to(np.asarray(exposure, dtype=np.float32), (V,)))
+        gain = _f32(np.broadcast_to(np.asarray(exposure, dtype=np.float32), (V,)).copy())
+        # Display encoding: the square root of linear radiance (gamma 1/2, close to sRGB's 1/2.2
+        # and much cheaper); a fixed per-pixel map keeps brightness constancy.
         rgb = (radiance.view(V, H * W, 3) * gain[:, None, None]).clamp_(0.0, 1.0).sqrt_()
     return rgb.view(V, H, W, 3), depth.view(V, H, W)
 
@@ -795,20 +835,21 @@ def _shade(world: World, scene: _SceneTensors, d: torch.Tensor, ray_len: torch.T
            t: torch.Tensor, prim: torch.Tensor, ray_class: torch.Tensor, camera: Camera) -> torch.Tensor:
     """Linear radiance ``(n, 3)`` of every ray (``n = V * H * W``, view-major).
 
-    Rays are sorted once by class (sky, ground, then each material) so that every shader works
-    on a contiguous slice.
+    Rays are sorted once by class (sky, ground, then objects by kind and material) so that
+    every shader works on a contiguous slice.
 
     Args:
         d: ``(n, 3)`` ray directions (camera-z 1); ray_len: ``(n,)`` their norms.
         centers: ``(V, 3)`` ray origins per view.
         t: ``(n,)`` hit parameter (+inf: sky). prim: ``(n,)`` primitive hit (objects only).
-        ray_class: ``(n,)`` int64: 0 sky, 1 ground, 2 + material.
+        ray_class: ``(n,)`` int64, see :data:`_SKY`, :data:`_GROUND`, :data:`_FIRST_OBJECT`.
     """
     n = len(t)
     order = torch.sort(ray_class.to(torch.int16)).indices
-    counts = torch.bincount(ray_class, minlength=_FIRST_MATERIAL).tolist()
+    counts = torch.bincount(ray_class, minlength=_FIRST_OBJECT + 3 * _N_MATERIALS).tolist()
     n_sky, n_ground = counts[_SKY], counts[_GROUND]
-    d, t, prim, ray_len = (x.index_select(0, order) for x in (d, t, prim, ray_len))
+    n_boxes = sum(counts[_FIRST_OBJECT : _FIRST_OBJECT + _N_MATERIALS])
+    d, t, ray_len = (x.index_select(0, order) for x in (d, t, ray_len))
     o = centers.index_select(0, order // (n // len(centers)))
     p = torch.addcmul(o, t[:, None], d)
     pixel_angle = 1.0 / camera.fx
@@ -823,17 +864,25 @@ def _shade(world: World, scene: _SceneTensors, d: torch.Tensor, ray_len: torch.T
     light = world.ambient + world.diffuse * float(scene.sun[2].clamp(min=0.0))
     radiance[ground] = shade_ground(world, scene.lines, scene.ground_colors, p[ground], footprint) * light
 
-    obj = slice(n_sky + n_ground, n)
-    pr, do, oo = prim[obj], d[obj], o[obj]
+    # Objects: boxes first, then cylinders and spheres (the class order puts them so).
+    obj = slice(ground.stop, n)
+    boxes, rounds = slice(ground.stop, ground.stop + n_boxes), slice(ground.stop + n_boxes, n)
+    pr = prim.index_select(0, order[obj])
     bounds = scene.bounds_t.index_select(0, pr)
     lo, hi = bounds[:, :3], bounds[:, 3:]
-    normal = _object_normals(scene, pr, p[obj], lo - oo, hi - oo, do)
-    cos = ((normal * do).sum(1).abs() / ray_len[obj]).clamp_(min=COS_FLOOR)
+    normal = torch.empty(n - ground.stop, 3)
+    nb, round_prims = n_boxes, pr[n_boxes:]
+    normal[:nb] = _box_normals(lo[:nb] - o[boxes], hi[:nb] - o[boxes], d[boxes])
+    is_cylinder = scene.kind.index_select(0, round_prims) == 1
+    normal[nb:] = _radial_normals(p[rounds], scene.centres.index_select(0, round_prims), is_cylinder)
+    cos = ((normal * d[obj]).sum(1).abs() / ray_len[obj]).clamp_(min=COS_FLOOR)
     surface = Surface(p=p[obj], normal=normal, footprint=t[obj] * ray_len[obj] * pixel_angle / cos,
                       app=scene.appearance.index_select(0, pr), lo=lo, hi=hi)
     light = world.ambient + world.diffuse * (normal @ scene.sun).clamp_(min=0.0)
-    radiance[obj] = shade_objects(surface, scene.material.index_select(0, pr)) * light[:, None]
-    return torch.empty_like(radiance).index_copy_(0, order, radiance)
+    material = scene.material.index_select(0, pr)  # sorted by (kind, material): runs, as shade_objects needs
+    radiance[obj] = shade_objects(surface, material) * light[:, None]
+    unsort = torch.empty_like(order).scatter_(0, order, torch.arange(n))
+    return radiance.index_select(0, unsort)
 
 
 def to_uint8(rgb: torch.Tensor) -> np.ndarray:

@@ -85,7 +85,8 @@ class Primitives:
     def bounds(self) -> np.ndarray:
         """``(N, 6)`` axis-aligned bounds of every primitive, in appearance order."""
         c, s = self.cylinders, self.spheres
-        cyl = np.stack([c[:, 0] - c[:, 2], c[:, 1] - c[:, 2], c[:, 3], c[:, 0] + c[:, 2], c[:, 1] + c[:, 2], c[:, 4]], 1)
+        x, y, r = c[:, 0], c[:, 1], c[:, 2]
+        cyl = np.stack([x - r, y - r, c[:, 3], x + r, y + r, c[:, 4]], 1)
         sph = np.concatenate([s[:, :3] - s[:, 3:], s[:, :3] + s[:, 3:]], 1)
         return np.concatenate([self.boxes, cyl.reshape(-1, 6), sph.reshape(-1, 6)], 0)
 
@@ -178,7 +179,7 @@ class Route:
 # Random streams
 # ---------------------------------------------------------------------------------------------
 
-_STREAM_GRID, _STREAM_ROUTE, _STREAM_LOOK, _STREAM_BLOCKS = 1, 2, 3, 4
+_STREAM_GRID, _STREAM_ROUTE, _STREAM_LOOK, _STREAM_BLOCKS, _STREAM_EXPOSURE = 1, 2, 3, 4, 5
 
 
 def _rng(seed: int, sequence: str, *stream: int) -> np.random.Generator:
@@ -277,6 +278,11 @@ def _turn_corners(grid: StreetGrid, rng: np.random.Generator, length_m: float) -
     return np.array(points)
 
 
+def _cross2(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """z component of the cross product of 2D vectors ``(..., 2)``: positive when b is left of a."""
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
 def _offset_polyline(points: np.ndarray, offset: float) -> np.ndarray:
     """Shift a polyline of axis-aligned segments ``offset`` metres to its right (into the lane)."""
     d = np.diff(points, axis=0)
@@ -310,7 +316,7 @@ def _fillet_path(points: np.ndarray, radii: np.ndarray, ds: float):
     pieces = []  # (kind, start_xy, heading0, length, curvature)
     start = points[0]
     for i in range(1, len(points) - 1):
-        turn = np.arctan2(np.cross(d[i - 1], d[i]), np.dot(d[i - 1], d[i]))
+        turn = np.arctan2(_cross2(d[i - 1], d[i]), np.dot(d[i - 1], d[i]))
         tangent = radii[i - 1] * np.tan(abs(turn) / 2)
         arc_start = points[i] - d[i - 1] * tangent
         pieces.append(("line", start, heading[i - 1], np.linalg.norm(arc_start - start), 0.0))
@@ -396,7 +402,7 @@ def make_route(grid: StreetGrid, rng: np.random.Generator, frames: int) -> Route
         raise ValueError(f"frames must be >= 1, got {frames}")
     length = frames * MAX_SPEED_MPS / FRAME_RATE_HZ + 40.0
     corners = _turn_corners(grid, rng, length)
-    turn_signs = np.sign(np.cross(np.diff(corners, axis=0)[:-1], np.diff(corners, axis=0)[1:]))
+    turn_signs = np.sign(_cross2(np.diff(corners, axis=0)[:-1], np.diff(corners, axis=0)[1:]))
     radii = np.where(turn_signs < 0, rng.uniform(9.0, 12.0, len(turn_signs)), rng.uniform(13.0, 20.0, len(turn_signs)))
     lane = _offset_polyline(corners, grid.lane_offset)
     ds = 0.05
@@ -491,7 +497,8 @@ def _pick(rng, palette, jitter=0.08):
 
 def _add_building(c: _Collector, rng, lo, hi):
     style = rng.choice([Material.BRICK, Material.PLASTER, Material.PANEL], p=[0.4, 0.4, 0.2])
-    wall = _pick(rng, {Material.BRICK: _BRICK_COLORS, Material.PLASTER: _PLASTER_COLORS, Material.PANEL: _PANEL_COLORS}[style])
+    palette = {Material.BRICK: _BRICK_COLORS, Material.PLASTER: _PLASTER_COLORS, Material.PANEL: _PANEL_COLORS}
+    wall = _pick(rng, palette[style])
     glass = _pick(rng, _GLASS_COLORS)
     floor_h = rng.uniform(2.8, 3.6)
     spacing = rng.uniform(2.0, 4.0)
@@ -690,3 +697,17 @@ def build_world(seed: int, sequence: str, frames: int, populate: bool = True) ->
         texture_seed=float(look_rng.random()),
     )
     return world, route
+
+
+def exposure_schedule(seed: int, sequence: str, frames: int, amplitude: float) -> np.ndarray:
+    """Per-frame exposure gains ``(frames,)``: ``exp(amplitude * f(t))`` with ``f`` smooth in [-1, 1].
+
+    ``amplitude = 0`` gives exactly 1 everywhere (brightness constancy holds); e.g. 0.1 varies
+    the exposure by up to about +-10 % over a few seconds, the same for both cameras of a frame.
+    """
+    if amplitude < 0:
+        raise ValueError(f"exposure amplitude must be >= 0, got {amplitude}")
+    if amplitude == 0:
+        return np.ones(frames)
+    t = np.arange(frames) / FRAME_RATE_HZ
+    return np.exp(amplitude * _smooth_signal(_rng(seed, sequence, _STREAM_EXPOSURE), 1.0, 8.0)(t))
