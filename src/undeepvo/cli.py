@@ -7,12 +7,19 @@ which registers its arguments and sets ``func``. Heavy imports happen inside ``f
 
 from __future__ import annotations
 
-import argparse
+import os
+
+# Idle OpenMP threads busy-wait by default. On a small shared CPU (2 cores, other processes
+# running) that makes 2-thread torch collapse to a fraction of 1-thread speed (measured: synth
+# 19 -> 0.3-0.7 frames/s). Passive waiting costs little on an idle machine. Must precede torch.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import argparse  # noqa: E402
 import importlib
 import sys
 
-from undeepvo import __version__
-from undeepvo.errors import UndeepvoError
+from undeepvo import __version__  # noqa: E402
+from undeepvo.errors import UndeepvoError  # noqa: E402
 
 COMMANDS = ["synth", "train", "infer", "eval", "demo", "bench", "export"]
 

@@ -192,9 +192,10 @@ def image_size(path) -> tuple[int, int]:
         raise DataError(f"{path}: unreadable or corrupt image ({exc})") from None
 
 
-def write_image(path, image: np.ndarray) -> None:
-    """Write a uint8 ``(H, W)`` or ``(H, W, 3)`` image as PNG."""
-    Image.fromarray(np.ascontiguousarray(image)).save(path)
+def write_image(path, image: np.ndarray, compress_level: int = 6) -> None:
+    """Write a uint8 ``(H, W)`` or ``(H, W, 3)`` image as PNG (``compress_level`` 1 is ~6x faster
+    to write than the default 6, for ~20% larger files)."""
+    Image.fromarray(np.ascontiguousarray(image)).save(path, compress_level=compress_level)
 
 
 def read_depth_png(path) -> np.ndarray:
@@ -212,12 +213,12 @@ def read_depth_png(path) -> np.ndarray:
     return raw.astype(np.float32) / DEPTH_SCALE
 
 
-def write_depth_png(path, depth_m: np.ndarray, max_depth: float = DEPTH_MAX_M) -> None:
+def write_depth_png(path, depth_m: np.ndarray, max_depth: float = DEPTH_MAX_M, compress_level: int = 6) -> None:
     """Write metres as a KITTI 16-bit depth PNG (x256); non-finite, <= 0 or > ``max_depth`` -> 0."""
     d = np.asarray(depth_m, dtype=np.float64)
     valid = np.isfinite(d) & (d > 0) & (d <= max_depth)
     raw = np.where(valid, np.round(d * DEPTH_SCALE), 0).astype(np.uint16)
-    Image.fromarray(raw).save(path)
+    Image.fromarray(raw).save(path, compress_level=compress_level)
 
 
 def list_images(folder) -> list[Path]:

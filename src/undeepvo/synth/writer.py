@@ -33,10 +33,17 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from PIL import Image
 
 from undeepvo import __version__
-from undeepvo.data.kitti import DEPTH_MAX_M, DEPTH_SCALE, write_calib, write_depth_png, write_poses, write_times
+from undeepvo.data.kitti import (
+    DEPTH_MAX_M,
+    DEPTH_SCALE,
+    write_calib,
+    write_depth_png,
+    write_image,
+    write_poses,
+    write_times,
+)
 from undeepvo.errors import ConfigError, DataError
 from undeepvo.geometry.camera import Camera
 from undeepvo.synth import DEFAULT_FRAMES, DEFAULT_SIZE, DEFAULT_TEST_SEQUENCES, DEFAULT_TRAIN_SEQUENCES
@@ -116,11 +123,6 @@ def _torch_threads(n: int):
         torch.set_num_threads(previous)
 
 
-def _write_png(path: Path, image: np.ndarray) -> None:
-    # Level 1: several times faster than PIL's default and still lossless.
-    Image.fromarray(image).save(path, compress_level=1)
-
-
 def _clear_frames(folder: Path) -> None:
     """Remove frames of an earlier run so that a shorter rerun leaves no stale images."""
     folder.mkdir(parents=True, exist_ok=True)
@@ -160,9 +162,10 @@ def _write_sequence(out_dir, sequence: str, frames: int, size=DEFAULT_SIZE, seed
         rgb, depth = render_views(world, T, camera, exposure=float(gains[k]))
         images = to_uint8(rgb)
         name = f"{k:06d}.png"
-        _write_png(folders[0] / name, images[0])
-        _write_png(folders[1] / name, images[1])
-        write_depth_png(folders[2] / name, depth[0].numpy())
+        # Level 1 PNG compression: ~6x faster to write than the default, ~20% larger files.
+        write_image(folders[0] / name, images[0], compress_level=1)
+        write_image(folders[1] / name, images[1], compress_level=1)
+        write_depth_png(folders[2] / name, depth[0].numpy(), compress_level=1)
 
     done = 0
     if workers > 1:
