@@ -163,7 +163,9 @@ config = resolve_config("cpu", overrides=json.loads(sys.argv[1]))
 trainer = Trainer(config, sys.argv[2], progress=False)
 assert trainer.dist.world_size == 2, trainer.dist
 trainer.run(steps=3)
-state = {k: v.detach().clone() for k, v in trainer.model.state_dict().items()}
+# Parameters, not buffers: BatchNorm statistics are per rank by design (DDP broadcasts rank 0's
+# at every forward, and rank 0 writes the checkpoint).
+state = {k: v.detach().clone() for k, v in trainer.model.named_parameters()}
 torch.save(state, os.path.join(sys.argv[2], f"rank{trainer.dist.rank}.pt"))
 cleanup(trainer.dist)
 """
@@ -190,5 +192,5 @@ def test_ddp_two_cpu_processes_keep_parameters_identical(tiny_kitti, tmp_path):
     from undeepvo.models.undeepvo import UnDeepVO
 
     torch.manual_seed(ckpt["config"]["train"]["seed"])
-    fresh = UnDeepVO(ckpt["config"]).state_dict()
+    fresh = dict(UnDeepVO(ckpt["config"]).named_parameters())
     assert any(not torch.equal(fresh[k], r0[k]) for k in r0)

@@ -28,7 +28,10 @@ DEFAULT_CONFIG: dict = {
         "photometric_prob": 0.2,  # the paper: brightness, gamma, colour shift on 20% of samples
         "rotation_aug": True,  # raise the share of turning pairs (criterion reads no GT)
         "turn_fraction": 0.4,
-        "reverse_prob": 0.5,  # time reversal: also balances left and right turns
+        # Time reversal (swap k and k+1) also balances left and right turns. Off by default: with
+        # it, the pose network must first tell forward from backward motion before any gradient
+        # agrees on the sign of t_z, and the scale of translation was learned far more slowly.
+        "reverse_prob": 0.0,
         "cache": True,  # keep resized images in memory (PNG decoding dominates on small CPUs)
         "num_workers": 0,
     },
@@ -38,10 +41,13 @@ DEFAULT_CONFIG: dict = {
         # (a 6-channel input, 1/128 resolution at the end), and a thin first layer starves it of
         # motion cues, so small presets keep it wider than the depth network.
         "pose_width": None,
+        "norm": "none",  # "none" (the paper) or "batch": BatchNorm after the convolutions
         "min_depth": 0.5,  # metres; depth = min * (max/min) ** sigmoid(x), see models/depth_net.py
         "max_depth": 100.0,
-        "translation_scale": 0.1,  # pose output scaling (metres, radians per unit of raw output)
-        "rotation_scale": 0.01,
+        # Pose output scaling (metres, radians per unit of raw output). Adam moves every weight by
+        # about lr per step, so these set how fast the heads can reach ~1 m and ~0.05 rad.
+        "translation_scale": 1.0,
+        "rotation_scale": 0.02,
     },
     "loss": {
         "ssim_weight": 0.85,  # lambda_s: photometric = l_s (1 - SSIM) / 2 + (1 - l_s) L1
@@ -83,9 +89,12 @@ PRESETS: dict[str, dict] = {
     # The paper: 416x128, full width, batch 8, Adam 1e-3, ~25 epochs on KITTI.
     "paper": {},
     # Learns metric depth and scale on 2 CPU cores within an hour on the synthetic world.
+    # BatchNorm (not in the paper): from scratch on 2 cores it was the difference between a network
+    # that still predicted one average scene after 400 steps (val Abs Rel 0.38, translation ratio
+    # 0.17) and one that used the image (Abs Rel 0.27, ratio 0.96 after 200 steps).
     "cpu": {
         "data": {"size": [256, 80]},
-        "model": {"width": 0.25},
+        "model": {"width": 0.25, "pose_width": 0.5, "norm": "batch"},
         "train": {"batch_size": 4, "precision": "fp32", "checkpoint_every": 100, "val_every": 500, "image_every": 250},
     },
 }

@@ -10,9 +10,11 @@ def build_models(config: dict) -> tuple[DepthNet, PoseNet]:
     """``(depth_net, pose_net)`` for ``config["data"]["size"]`` and ``config["model"]``."""
     size = tuple(config["data"]["size"])
     m = config["model"]
-    depth_net = DepthNet(size, width=m["width"], min_depth=m["min_depth"], max_depth=m["max_depth"])
+    norm = m.get("norm", "none")
+    depth_net = DepthNet(size, width=m["width"], min_depth=m["min_depth"], max_depth=m["max_depth"], norm=norm)
     pose_width = m["width"] if m.get("pose_width") is None else m["pose_width"]
     pose_net = PoseNet(
-        size, width=pose_width, translation_scale=m["translation_scale"], rotation_scale=m["rotation_scale"]
+        size, width=pose_width, translation_scale=m["translation_scale"], rotation_scale=m["rotation_scale"],
+        norm=norm,
     )
     return depth_net, pose_net

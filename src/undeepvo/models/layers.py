@@ -16,8 +16,18 @@ def scaled_channels(channels: int, width: float) -> int:
     return max(4, int(round(channels * width)))
 
 
-def conv(in_ch: int, out_ch: int, kernel: int, stride: int, act: type[nn.Module]) -> nn.Sequential:
-    """Convolution with 'same'-style padding followed by an activation."""
+def conv(in_ch: int, out_ch: int, kernel: int, stride: int, act: type[nn.Module], norm: str = "none") -> nn.Sequential:
+    """Convolution with 'same'-style padding, optional batch norm, then an activation.
+
+    ``norm="batch"`` adds BatchNorm2d (the convolution then has no bias). It is not in the paper;
+    from scratch, without pretrained weights, it makes the networks use image structure far sooner.
+    """
+    if norm not in ("none", "batch"):
+        raise ValueError(f"norm must be 'none' or 'batch', got {norm!r}")
+    if norm == "batch":
+        return nn.Sequential(
+            nn.Conv2d(in_ch, out_ch, kernel, stride, padding=kernel // 2, bias=False), nn.BatchNorm2d(out_ch), act(inplace=True)
+        )
     return nn.Sequential(nn.Conv2d(in_ch, out_ch, kernel, stride, padding=kernel // 2), act(inplace=True))
 
 

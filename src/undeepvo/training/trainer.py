@@ -165,6 +165,10 @@ class Trainer:
             self.model = self.model.to(memory_format=torch.channels_last)
         self.loss_fn = UnDeepVOLoss(self.config["loss"])
         if self.dist.distributed:
+            if dev.type == "cuda":
+                # One set of BatchNorm statistics over the global batch (NCCL only; on CPU, gloo
+                # ranks keep their own statistics and DDP broadcasts rank 0's every forward).
+                self.model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(self.model)
             unused = self.config["loss"]["num_scales"] < 4
             self.ddp = DDP(self.model, device_ids=[dev.index] if dev.type == "cuda" else None, find_unused_parameters=unused)
         else:
@@ -364,7 +368,7 @@ class Trainer:
         self.bad_steps += 1
         if self.dist.is_main:
             warnings.warn(
-                f"step {self.step + 1}: non-finite loss or gradient ({float(total):.4g}); step skipped "
+                f"step {self.step + 1}: non-finite loss or gradient ({float(total.detach()):.4g}); step skipped "
                 f"({self.bad_steps}/{self.tcfg['max_bad_steps']} in a row)",
                 RuntimeWarning,
                 stacklevel=2,
