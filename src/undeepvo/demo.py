@@ -30,20 +30,21 @@ class DemoOptions:
     test_sequences: tuple = ("09",)
     train_frames: int = 300
     test_frames: int = 600
-    steps: int = 900  # cpu-preset steps (~1 step/s on 2 cores at batch 4)
+    steps: int = 650  # cpu-preset steps (~0.9 step/s on 2 cores at batch 4: ~12 min)
     preset: str = "cpu"
     overrides: list = field(default_factory=list)
     progress: bool = True
 
     def commands(self, out: Path) -> list[str]:
-        """The CLI commands equivalent to each stage."""
+        """The CLI commands equivalent to each stage (shell-quoted)."""
+        import shlex
+
         data, run = out / "data", out / "run"
-        seqs = " ".join(self.train_sequences + self.test_sequences)
         size = f"{self.size[0]}x{self.size[1]}"
-        sets = "".join(f" --set {o}" for o in self.overrides)
+        sets = "".join(f" --set {shlex.quote(o)}" for o in self.overrides)
         cmds = [
-            f"undeepvo synth --out {data} --sequences {seqs} --frames {self.train_frames} --size {size} --seed {self.seed}"
-            + (f"  # test sequences with --frames {self.test_frames}" if self.test_frames != self.train_frames else ""),
+            f"undeepvo synth --out {data} --sequences {' '.join(self.train_sequences)} --frames {self.train_frames} --size {size} --seed {self.seed}",
+            f"undeepvo synth --out {data} --sequences {' '.join(self.test_sequences)} --frames {self.test_frames} --size {size} --seed {self.seed}",
             f"undeepvo train --data {data} --preset {self.preset} --out {run} --steps {self.steps}"
             f" --set train.seed={self.seed}{sets}",
         ]
