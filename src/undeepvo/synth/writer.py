@@ -25,7 +25,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
@@ -48,6 +47,7 @@ from undeepvo.errors import ConfigError, DataError
 from undeepvo.geometry.camera import Camera
 from undeepvo.synth import DEFAULT_FRAMES, DEFAULT_SIZE, DEFAULT_TEST_SEQUENCES, DEFAULT_TRAIN_SEQUENCES
 from undeepvo.synth.render import render_views, stereo_poses, to_uint8
+from undeepvo.utils.progress import Progress
 from undeepvo.synth.world import FRAME_RATE_HZ, build_world, exposure_schedule
 
 SYNTH_FORMAT = "undeepvo-synth"
@@ -183,27 +183,6 @@ def _write_sequence(out_dir, sequence: str, frames: int, size=DEFAULT_SIZE, seed
     return {"frames": frames, "seconds": time.perf_counter() - start}
 
 
-def _progress_printer(sequence: str, stream):
-    """One status line per sequence, redrawn in place on terminals."""
-    interactive = stream.isatty()
-    last = [0.0]
-    began = time.perf_counter()
-
-    def on_frame(done: int, total: int) -> None:
-        now = time.perf_counter()
-        if done == total or (interactive and now - last[0] > 0.25):
-            last[0] = now
-            rate = done / max(now - began, 1e-9)
-            text = f"  sequence {sequence}: {done}/{total} frames, {rate:.1f} frames/s"
-            if interactive:
-                stream.write("\r" + text + ("\n" if done == total else ""))
-            elif done == total:
-                stream.write(text + "\n")
-            stream.flush()
-
-    return on_frame
-
-
 def _settings(seed: int, size, exposure_jitter: float) -> dict:
     """The manifest fields that must agree for sequences to share one dataset root."""
     return {"version": SYNTH_VERSION, "seed": int(seed), "width": int(size[0]), "height": int(size[1]),
@@ -280,8 +259,9 @@ def synthesize(out_dir, sequences=None, frames: int = DEFAULT_FRAMES, size=DEFAU
     start = time.perf_counter()
     with _torch_threads(1):
         for name in sequences:
-            on_frame = _progress_printer(name, sys.stderr) if progress else None
-            _write_sequence(root, name, frames, size, seed, exposure_jitter, workers, on_frame)
+            with Progress(frames, f"sequence {name}", unit="frame", enabled=progress) as bar:
+                _write_sequence(root, name, frames, size, seed, exposure_jitter, workers,
+                                lambda done, total: bar.update(done - bar.n))
     seconds = time.perf_counter() - start
 
     all_frames = {**kept_frames, **{name: int(frames) for name in sequences}}
