@@ -497,3 +497,52 @@ def test_bad_arguments(root):
     with pytest.raises(IndexError):
         ds[len(ds)]
     assert_samples_equal(ds[-1], ds[len(ds) - 1])
+
+
+def test_mirrored_sample_is_a_consistent_rig_with_mirrored_motion(tmp_path):
+    """Mirroring must keep the geometry valid: on the synthetic world's exact GT, the stereo and
+    temporal warps of a mirrored sample are as good as of the original, and its GT yaw flips."""
+    import math
+
+    from undeepvo.geometry.pose import matrix_to_euler
+    from undeepvo.losses.terms import spatial_photometric_loss, stereo_disparities, temporal_losses
+    from undeepvo.synth import synthesize
+    from undeepvo.synth.render import render_views, stereo_poses
+    from undeepvo.synth.world import build_world
+
+    root = tmp_path / "world"
+    synthesize(root, sequences=["00"], frames=20, size=(208, 64), seed=3, progress=False)
+    plain = StereoPairDataset(root, ["00"], size=(208, 64), augment=True, photometric_prob=0.0, rotation_aug=False, include_gt=True, flip_prob=0.0)
+    mirrored = StereoPairDataset(root, ["00"], size=(208, 64), augment=True, photometric_prob=0.0, rotation_aug=False, include_gt=True, flip_prob=1.0)
+    k = 12
+    a, m = plain[k], mirrored[k]
+    assert bool(m["flipped"]) and not bool(a["flipped"])
+    torch.testing.assert_close(m["left_k"], a["right_k"].flip(-1))
+    assert float(m["K"][0, 2]) == pytest.approx(207 - float(a["K"][0, 2]))
+    yaw = lambda T: float(matrix_to_euler(T[None, :3, :3])[0, 1])  # noqa: E731
+    assert yaw(m["gt_T_k_k1"]) == pytest.approx(-yaw(a["gt_T_k_k1"]), abs=1e-6)
+
+    # Exact depth of the right camera (the mirrored sample's left) from the renderer.
+    world, route = build_world(3, "00", 20)
+    from undeepvo.synth.writer import synth_camera
+
+    cam = synth_camera(208, 64)
+    T = np.concatenate([stereo_poses(route.T_world_cam0[i], 0.06, 0.54) for i in (k, k + 1)])
+    _, depth = render_views(world, T, cam)  # left_k, right_k, left_k1, right_k1
+    depth = torch.where(torch.isfinite(depth), depth, torch.full_like(depth, 1000.0))[:, None]
+
+    def errors(sample, d_left_k, d_right_k, d_left_k1):
+        dl, dr = stereo_disparities(d_left_k, d_right_k, sample["K"][None], sample["baseline"][None])
+        spatial = float(spatial_photometric_loss(sample["left_k"][None], sample["right_k"][None], dl, dr)[0])
+        temporal = float(temporal_losses(sample["left_k"][None], sample["left_k1"][None], d_left_k, d_left_k1,
+                                         sample["gt_T_k_k1"][None], sample["K"][None])[0])
+        return spatial, temporal
+
+    plain_err = errors(a, depth[0:1], depth[1:2], depth[2:3])
+    mirror_err = errors(m, depth[1:2].flip(-1), depth[0:1].flip(-1), depth[3:4].flip(-1))
+    for p, q in zip(plain_err, mirror_err):
+        assert q < 1.5 * p + 0.01, (plain_err, mirror_err)
+    # And a wrong (unmirrored) pose on the mirrored sample is clearly worse when the car turns.
+    if abs(yaw(a["gt_T_k_k1"])) > math.radians(0.5):
+        wrong = dict(m, gt_T_k_k1=a["gt_T_k_k1"])
+        assert errors(wrong, depth[1:2].flip(-1), depth[0:1].flip(-1), depth[3:4].flip(-1))[1] > mirror_err[1]

@@ -32,6 +32,11 @@ DEFAULT_CONFIG: dict = {
         # it, the pose network must first tell forward from backward motion before any gradient
         # agrees on the sign of t_z, and the scale of translation was learned far more slowly.
         "reverse_prob": 0.0,
+        # Mirror samples (flip images, swap cameras): balances left and right turns without the
+        # direction ambiguity of time reversal. The demo's 4-sequence world has 487 deg of right
+        # turns and 90 deg of left; trained without mirroring, its pose network called every
+        # turn a right turn.
+        "flip_prob": 0.5,
         "cache": True,  # keep resized images in memory (PNG decoding dominates on small CPUs)
         "num_workers": 0,
     },

@@ -88,6 +88,10 @@ class StereoPairDataset(Dataset):
         rotation_aug: repeat turning pairs so they make up about ``turn_fraction`` (with ``augment``).
         turn_fraction: wanted share of turning samples per epoch, in ``[0, 1)``.
         reverse_prob: probability of swapping ``k`` and ``k+1`` (with ``augment``).
+        flip_prob: probability of mirroring a sample (with ``augment``): all four images flipped
+            left-right and the two cameras swapped, so the rig stays a valid rectified pair and a
+            right turn becomes a left turn (``cx -> W - 1 - cx``). Balances turn directions, which
+            a synthetic or real training set need not do by itself.
         include_gt: add GT pose and depth (validation and reporting only; training never reads them).
         cache: keep the resized uint8 images in memory (loaded at construction, so DataLoader workers
             share them copy-on-write). Costs ``2 * frames * W * H * C`` bytes; use False for full KITTI.
@@ -119,6 +123,7 @@ class StereoPairDataset(Dataset):
         rotation_aug: bool = True,
         turn_fraction: float = 0.4,
         reverse_prob: float = 0.5,
+        flip_prob: float = 0.0,
         include_gt: bool = False,
         cache: bool = True,
         seed: int = 0,
@@ -142,6 +147,7 @@ class StereoPairDataset(Dataset):
         self.augment = bool(augment)
         self.photometric_prob = _check_probability("photometric_prob", photometric_prob)
         self.reverse_prob = _check_probability("reverse_prob", reverse_prob)
+        self.flip_prob = _check_probability("flip_prob", flip_prob)
         if not 0.0 <= turn_fraction < 1.0:
             raise ValueError(f"turn_fraction must be in [0, 1), got {turn_fraction}")
         self.rotation_aug = bool(rotation_aug)
@@ -253,17 +259,24 @@ class StereoPairDataset(Dataset):
         reverse = self.augment and rng.random() < self.reverse_prob
         jitter = self.augment and rng.random() < self.photometric_prob
         params = sample_photometric_params(rng)
+        flip = self.augment and rng.random() < self.flip_prob  # drawn last: earlier draws keep their values
 
         a, b = (k + 1, k) if reverse else (k, k + 1)
         images = torch.stack(
             [_to_float_rgb(self._image(s, a, "left")), _to_float_rgb(self._image(s, b, "left")),
              _to_float_rgb(self._image(s, a, "right")), _to_float_rgb(self._image(s, b, "right"))]
         )  # (4, 3, H, W)
+        K = self._K[s].clone()
+        if flip:
+            # Mirror the rig: the flipped right image is the new left one and vice versa.
+            images = images.flip(-1)[[2, 3, 0, 1]]
+            K[0, 2] = (self.width - 1) - K[0, 2]
         if jitter:
             images = photometric_augment(images, *params)
         sample = {
             "left_k": images[0], "left_k1": images[1], "right_k": images[2], "right_k1": images[3],
-            "K": self._K[s].clone(),
+            "K": K,
+            "flipped": torch.tensor(flip),
             "baseline": self._baseline[s].clone(),
             "index": torch.tensor(index, dtype=torch.int64),
             "reversed": torch.tensor(reverse),
@@ -272,16 +285,25 @@ class StereoPairDataset(Dataset):
             "frame_k1": torch.tensor(b, dtype=torch.int64),
         }
         if self.include_gt:
-            sample.update(self._ground_truth(s, a, b))
+            sample.update(self._ground_truth(s, a, b, flip))
         return sample
 
-    def _ground_truth(self, s: int, a: int, b: int) -> dict:
+    def _ground_truth(self, s: int, a: int, b: int, flip: bool = False) -> dict:
         poses = self._poses_left[s]
         if poses is not None:
-            T_k_k1 = torch.as_tensor(np.linalg.inv(poses[a]) @ poses[b], dtype=torch.float32)
+            T = np.linalg.inv(poses[a]) @ poses[b]
+            if flip:
+                # The new left camera is the mirrored right one: conjugate by the baseline shift,
+                # then by the mirror M = diag(-1, 1, 1).
+                T_left_right = np.eye(4)
+                T_left_right[0, 3] = float(self._baseline[s])
+                T = np.linalg.inv(T_left_right) @ T @ T_left_right
+                M = np.diag([-1.0, 1.0, 1.0, 1.0])
+                T = M @ T @ M
+            T_k_k1 = torch.as_tensor(T, dtype=torch.float32)
         else:
             T_k_k1 = torch.eye(4)
-        depth = self._depth_map(s, a)
+        depth = None if flip else self._depth_map(s, a)  # no GT depth for the right camera
         return {
             "gt_T_k_k1": T_k_k1,
             "has_gt_pose": torch.tensor(poses is not None),

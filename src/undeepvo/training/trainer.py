@@ -134,6 +134,7 @@ class Trainer:
             rotation_aug=data["rotation_aug"],
             turn_fraction=data["turn_fraction"],
             reverse_prob=data["reverse_prob"],
+            flip_prob=data["flip_prob"],
             cache=data["cache"],
             seed=self.tcfg["seed"],
             cameras=tuple(data["cameras"]),
