@@ -114,7 +114,7 @@ def test_sample_keys_shapes_and_dtypes(root):
         assert 0.0 <= sample[key].min() and sample[key].max() <= 1.0
     expected = {
         "K": ((3, 3), torch.float32), "baseline": ((), torch.float32), "index": ((), torch.int64),
-        "reversed": ((), torch.bool), "sequence": ((), torch.int64), "frame_k": ((), torch.int64),
+        "reversed": ((), torch.bool), "flipped": ((), torch.bool), "sequence": ((), torch.int64), "frame_k": ((), torch.int64),
         "frame_k1": ((), torch.int64), "gt_T_k_k1": ((4, 4), torch.float32), "has_gt_pose": ((), torch.bool),
         "gt_depth_k": ((1, h, w), torch.float32), "has_gt_depth": ((), torch.bool),
     }  # fmt: skip
