@@ -328,13 +328,17 @@ def ate(gt: np.ndarray, est: np.ndarray, align: str = "sim3") -> dict:
     """
     aligned, scale = align_positions(gt, est, align)
     err = np.linalg.norm(aligned - np.asarray(gt, dtype=np.float64)[:, :3, 3], axis=1)
+    return {**_position_error_summary(err, align), "scale": float(scale)}
+
+
+def _position_error_summary(err: np.ndarray, align: str) -> dict:
+    """RMSE, mean, median and max of per-frame position errors ``(N,)`` in metres."""
     return {
         "align": align,
         "rmse": float(np.sqrt(np.mean(err**2))),
         "mean": float(np.mean(err)),
         "median": float(np.median(err)),
         "max": float(np.max(err)),
-        "scale": float(scale),
         "frames": int(len(err)),
     }
 
@@ -483,13 +487,8 @@ def _pooled_ate(gt: dict, est: dict, names: list[str], align: str) -> dict:
         scales.append(scale)
     err = np.concatenate(errors)
     return {
-        "align": align,
-        "rmse": float(np.sqrt(np.mean(err**2))),
-        "mean": float(np.mean(err)),
-        "median": float(np.median(err)),
-        "max": float(np.max(err)),
+        **_position_error_summary(err, align),
         "scales": {name: float(s) for name, s in zip(names, scales)},  # one alignment per sequence
-        "frames": int(len(err)),
     }
 
 
