@@ -41,7 +41,16 @@ def _check(x: torch.Tensor, name: str, shape: str, ndim: int, dim1: int | None =
 
 
 def pixel_grid(height: int, width: int, dtype=torch.float32, device=None) -> torch.Tensor:
-    """Homogeneous pixel coordinates ``(3, H, W)``: rows ``u``, ``v`` and ones."""
+    """Homogeneous pixel coordinates ``(3, H, W)``: rows ``u``, ``v`` and ones.
+
+    Cached per size, dtype and device: the loss asks for the same few grids at every step. The
+    returned tensor is shared, so callers must not modify it in place.
+    """
+    return _pixel_grid(int(height), int(width), dtype, torch.device(device) if device is not None else torch.device("cpu"))
+
+
+@functools.lru_cache(maxsize=32)
+def _pixel_grid(height: int, width: int, dtype, device) -> torch.Tensor:
     v, u = torch.meshgrid(
         torch.arange(height, dtype=dtype, device=device),
         torch.arange(width, dtype=dtype, device=device),
