@@ -8,15 +8,18 @@ which registers its arguments and sets ``func``. Heavy imports happen inside ``f
 from __future__ import annotations
 
 import os
+import sys
 
-# Idle OpenMP threads busy-wait by default. On a small shared CPU (2 cores, other processes
-# running) that makes 2-thread torch collapse to a fraction of 1-thread speed (measured: synth
-# 19 -> 0.3-0.7 frames/s). Passive waiting costs little on an idle machine. Must precede torch.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# OpenMP's wait policy must be chosen before torch loads. Idle threads spin by default, which is
+# what training and inference want: with PASSIVE (threads sleep between the many small ops of the
+# loss) the cpu preset trained at 2.8 instead of 5.5 samples/s on 2 idle cores. The ray caster of
+# ``synth`` is the exception: run beside other work on a small CPU, spinning threads made it
+# collapse (19 -> 0.3-0.7 frames/s), so it waits passively. An explicit OMP_WAIT_POLICY wins.
+if len(sys.argv) > 1 and sys.argv[1] == "synth":
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse  # noqa: E402
 import importlib
-import sys
 
 from undeepvo import __version__  # noqa: E402
 from undeepvo.errors import UndeepvoError  # noqa: E402
