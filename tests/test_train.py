@@ -65,6 +65,31 @@ def test_lr_schedule_halves_every_fifth():
     assert [step_lr_factor(s, 100) for s in (0, 19, 20, 39, 40, 99)] == [1, 1, 0.5, 0.5, 0.25, 0.5**4]
 
 
+def test_time_budget_is_replanned_after_the_slow_first_steps(tiny_kitti, tmp_path, monkeypatch):
+    """A --minutes run plans its LR schedule from the first steps, which are the slowest. A fake
+    clock (6 steps at 0.25 s, then 0.125 s) shows the plan is corrected while the LR is unchanged:
+    planned from steps 3-6 alone, a 15 s budget would stop after 60 steps, at 8.5 s."""
+    import types
+
+    from undeepvo.training import trainer as trainer_module
+
+    clock = {"t": 0.0, "steps": 0}
+    monkeypatch.setattr(trainer_module, "time", types.SimpleNamespace(perf_counter=lambda: clock["t"]))
+    original = Trainer.train_step
+
+    def timed_step(self, batch):
+        clock["steps"] += 1
+        clock["t"] += 0.25 if clock["steps"] <= 6 else 0.125
+        return original(self, batch)
+
+    monkeypatch.setattr(Trainer, "train_step", timed_step)
+    config = tiny(tiny_kitti, "train.val_every=0", "train.checkpoint_every=100000", "train.log_every=100000", "train.image_every=0")
+    summary = train(config, tmp_path / "run", minutes=0.25, progress=False)
+    # Re-planned at step 20 from the speed of steps 7-20: 20 + (15 - 3.25) / 0.125 = 114 steps,
+    # which end exactly at the deadline. (At step 100 the first LR halving has passed: no change.)
+    assert summary["total_steps"] == 114 and summary["step"] == 114
+
+
 def test_short_run_writes_config_checkpoint_logs_and_validation(tiny_kitti, tmp_path):
     out = tmp_path / "run"
     summary = train(tiny(tiny_kitti), out, steps=3, progress=False)

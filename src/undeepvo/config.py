@@ -47,6 +47,8 @@ DEFAULT_CONFIG: dict = {
         # motion cues, so small presets keep it wider than the depth network.
         "pose_width": None,
         "norm": "none",  # "none" (the paper) or "batch": BatchNorm after the convolutions
+        # Convolution padding: "zeros" (the paper) or "replicate" (edge values; see models/layers.py).
+        "padding": "zeros",
         "min_depth": 0.5,  # metres; depth = min * (max/min) ** sigmoid(x), see models/depth_net.py
         "max_depth": 100.0,
         # Pose output scaling (metres, radians per unit of raw output). Adam moves every weight by

@@ -40,6 +40,7 @@ class DepthNet(nn.Module):
         width: channel multiplier.
         min_depth, max_depth: output bounds in metres.
         norm: "none" (the paper) or "batch" (BatchNorm after every convolution but the heads).
+        padding: "zeros" (the paper) or "replicate", for every convolution including the heads.
 
     Shapes:
         forward(image ``(B, 3, H, W)`` in [0, 1]) -> list of 4 depth maps, finest first:
@@ -47,7 +48,7 @@ class DepthNet(nn.Module):
         (sizes rounded up for odd dimensions). In eval mode, :meth:`predict` returns only the finest.
     """
 
-    def __init__(self, size=(416, 128), width: float = 1.0, min_depth: float = 0.5, max_depth: float = 100.0, norm: str = "none"):
+    def __init__(self, size=(416, 128), width: float = 1.0, min_depth: float = 0.5, max_depth: float = 100.0, norm: str = "none", padding: str = "zeros"):
         super().__init__()
         if not 0 < min_depth < max_depth:
             raise ValueError(f"need 0 < min_depth < max_depth, got {min_depth}, {max_depth}")
@@ -57,7 +58,7 @@ class DepthNet(nn.Module):
         enc, in_ch, skip_ch = [], 3, []
         for ch, k in zip(ENCODER_CHANNELS, ENCODER_KERNELS):
             out_ch = scaled_channels(ch, width)
-            enc.append(nn.Sequential(conv(in_ch, out_ch, k, 1, act, norm), conv(out_ch, out_ch, k, 2, act, norm)))
+            enc.append(nn.Sequential(conv(in_ch, out_ch, k, 1, act, norm, padding), conv(out_ch, out_ch, k, 2, act, norm, padding)))
             skip_ch.append(out_ch)
             in_ch = out_ch
         self.encoder = nn.ModuleList(enc)
@@ -66,12 +67,12 @@ class DepthNet(nn.Module):
         skips = [skip_ch[i] for i in range(5, -1, -1)] + [0]  # image-resolution level has no skip
         for level, ch in enumerate(DECODER_CHANNELS):
             out_ch = scaled_channels(ch, width)
-            self.upconvs.append(conv(in_ch, out_ch, 3, 1, act, norm))
+            self.upconvs.append(conv(in_ch, out_ch, 3, 1, act, norm, padding))
             scale = len(DECODER_CHANNELS) - 1 - level  # 6 .. 0: output is 1/2**scale of the input
             extra = 1 if 0 <= scale < NUM_SCALES - 1 else 0  # upsampled coarser depth
-            self.iconvs.append(conv(out_ch + skips[level] + extra, out_ch, 3, 1, act, norm))
+            self.iconvs.append(conv(out_ch + skips[level] + extra, out_ch, 3, 1, act, norm, padding))
             if scale < NUM_SCALES:
-                self.heads[str(scale)] = nn.Conv2d(out_ch, 1, 3, 1, 1)
+                self.heads[str(scale)] = nn.Conv2d(out_ch, 1, 3, 1, 1, padding_mode=padding)
             in_ch = out_ch
         self._log_min = math.log(self.min_depth)
         self._log_range = math.log(self.max_depth) - math.log(self.min_depth)

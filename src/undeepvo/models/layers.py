@@ -16,19 +16,37 @@ def scaled_channels(channels: int, width: float) -> int:
     return max(4, int(round(channels * width)))
 
 
-def conv(in_ch: int, out_ch: int, kernel: int, stride: int, act: type[nn.Module], norm: str = "none") -> nn.Sequential:
+PADDINGS = ("zeros", "replicate")
+
+
+def check_padding(padding: str) -> str:
+    if padding not in PADDINGS:
+        raise ValueError(f"padding must be one of {PADDINGS}, got {padding!r}")
+    return padding
+
+
+def conv(
+    in_ch: int, out_ch: int, kernel: int, stride: int, act: type[nn.Module], norm: str = "none", padding: str = "zeros"
+) -> nn.Sequential:
     """Convolution with 'same'-style padding, optional batch norm, then an activation.
 
     ``norm="batch"`` adds BatchNorm2d (the convolution then has no bias). It is not in the paper;
     from scratch, without pretrained weights, it makes the networks use image structure far sooner.
+    ``padding="replicate"`` pads with the edge values instead of zeros (TensorFlow's 'SAME',
+    which the paper used, pads zeros). A zero border is a fake frame around every feature map;
+    the cpu-preset depth network trained with it predicted a ~4%-wide band along the left and
+    right image edges 1.2-1.5x too far (Abs Rel 0.56-0.80 there, 0.07-0.16 inside).
     """
     if norm not in ("none", "batch"):
         raise ValueError(f"norm must be 'none' or 'batch', got {norm!r}")
+    mode = check_padding(padding)
     if norm == "batch":
         return nn.Sequential(
-            nn.Conv2d(in_ch, out_ch, kernel, stride, padding=kernel // 2, bias=False), nn.BatchNorm2d(out_ch), act(inplace=True)
+            nn.Conv2d(in_ch, out_ch, kernel, stride, padding=kernel // 2, bias=False, padding_mode=mode),
+            nn.BatchNorm2d(out_ch),
+            act(inplace=True),
         )
-    return nn.Sequential(nn.Conv2d(in_ch, out_ch, kernel, stride, padding=kernel // 2), act(inplace=True))
+    return nn.Sequential(nn.Conv2d(in_ch, out_ch, kernel, stride, padding=kernel // 2, padding_mode=mode), act(inplace=True))
 
 
 def normalize_images(x: torch.Tensor) -> torch.Tensor:

@@ -30,13 +30,14 @@ class PoseNet(nn.Module):
         translation_scale, rotation_scale: output scaling. Raw outputs start near zero, so these
             set the initial step size in metres and radians; they keep the two heads well conditioned.
         norm: "none" (the paper) or "batch" (BatchNorm after each convolution).
+        padding: "zeros" (the paper) or "replicate" (see :func:`undeepvo.models.layers.conv`).
 
     Shapes:
         forward(frame_k ``(B, 3, H, W)``, frame_k1 ``(B, 3, H, W)``) -> ``(B, 6)`` as
         ``(tx, ty, tz, rx, ry, rz)`` in metres and radians.
     """
 
-    def __init__(self, size=(416, 128), width: float = 1.0, translation_scale: float = 0.1, rotation_scale: float = 0.01, norm: str = "none"):
+    def __init__(self, size=(416, 128), width: float = 1.0, translation_scale: float = 0.1, rotation_scale: float = 0.01, norm: str = "none", padding: str = "zeros"):
         super().__init__()
         self.size = (int(size[0]), int(size[1]))
         self.translation_scale = float(translation_scale)
@@ -44,7 +45,7 @@ class PoseNet(nn.Module):
         layers, in_ch = [], 6
         for ch, k in zip(POSE_CHANNELS, POSE_KERNELS):
             out_ch = scaled_channels(ch, width)
-            layers.append(conv(in_ch, out_ch, k, 2, nn.ReLU, norm))
+            layers.append(conv(in_ch, out_ch, k, 2, nn.ReLU, norm, padding))
             in_ch = out_ch
         self.encoder = nn.Sequential(*layers)
         # Each stride-2 convolution with padding k//2 maps n -> ceil(n / 2).

@@ -32,6 +32,10 @@ from undeepvo.training.sampler import ResumableDistributedSampler
 from undeepvo.utils.progress import Progress
 
 
+# Measured steps after which a time-budgeted run (re)plans its total number of steps.
+REPLAN_AT = (6, 20, 100)
+
+
 def step_lr_factor(step: int, total_steps: int, every: float = 0.2) -> float:
     """The paper's schedule: the learning rate halves every ``every * total_steps`` iterations."""
     period = max(1, int(round(total_steps * every)))
@@ -300,6 +304,7 @@ class Trainer:
         # Otherwise: a resumed run keeps its planned total; a fresh run with a time budget plans
         # its total from the measured speed of its first steps (the LR schedule needs a length).
         deadline = self._start_time + minutes * 60.0 if minutes is not None else None
+        planning = self.total_steps is None and minutes is not None
         bar = Progress(self.total_steps, "train", unit="step", enabled=self.show_progress)
         bar.n = self.step
         samples, t_measure, measured_steps = 0, None, 0
@@ -323,11 +328,20 @@ class Trainer:
                     samples += self.tcfg["batch_size"] * self.dist.world_size
                     measured_steps += 1
                     if measured_steps == 2:
-                        t_measure = time.perf_counter()  # skip the first (warm-up) steps
-                    if self.total_steps is None and measured_steps == 6:
-                        per_step = (time.perf_counter() - t_measure) / 4
-                        self.total_steps = self._plan_from_budget(minutes, per_step)
-                        bar.total = self.total_steps
+                        t_measure, n_measure = time.perf_counter(), 2  # skip the first (warm-up) steps
+                    if planning and measured_steps in REPLAN_AT:
+                        # The LR schedule needs a length from the first steps, but those are the
+                        # slowest (allocator and thread warm-up): planned from steps 3-6 only, a
+                        # 58-minute budget ended after 42. Re-plan from the speed since the last
+                        # plan while the LR is still at its first value, so the schedule stays
+                        # the paper's.
+                        now = time.perf_counter()
+                        per_step = (now - t_measure) / (measured_steps - n_measure)
+                        t_measure, n_measure = now, measured_steps
+                        planned = self._plan_from_budget(minutes, per_step)
+                        if self.total_steps is None or self.step < planned * self.tcfg["lr_halvings_every"]:
+                            self.total_steps = planned
+                            bar.total = self.total_steps
                     bar.update(1, loss=float(total.detach()), lr=self.optimizer.param_groups[0]["lr"])
                     self._log(total, terms, visuals, depths, batch, time.perf_counter() - t0)
                     if self.step % self.tcfg["checkpoint_every"] == 0:

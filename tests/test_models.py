@@ -1,0 +1,84 @@
+"""The networks: the paper's layer layout, any input size and batch, bounded depth, padding."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn as nn
+
+from undeepvo.config import resolve_config
+from undeepvo.models import build_models
+from undeepvo.models.depth_net import DepthNet
+from undeepvo.models.pose_net import PoseNet
+
+
+def convs(module):
+    return [m for m in module.modules() if isinstance(m, nn.Conv2d)]
+
+
+def test_pose_net_follows_the_paper_layout():
+    net = PoseNet((416, 128), width=1.0)
+    layers = convs(net)
+    assert [c.out_channels for c in layers] == [16, 32, 64, 128, 256, 256, 512]
+    assert [c.kernel_size[0] for c in layers] == [7, 5, 3, 3, 3, 3, 3]
+    assert all(c.stride == (2, 2) for c in layers)
+    assert layers[0].in_channels == 6
+    # Two separate 512-512-3 branches, the first layer sized from the input resolution (416x128
+    # after 7 stride-2 convolutions: 4 x 1 cells of 512 channels).
+    linears = [m for m in net.modules() if isinstance(m, nn.Linear)]
+    assert [(l.in_features, l.out_features) for l in linears] == [(2048, 512), (512, 512), (512, 3)] * 2
+
+
+def test_depth_net_encoder_follows_the_paper_layout():
+    net = DepthNet((416, 128), width=1.0)
+    encoder = convs(net.encoder)
+    assert [c.out_channels for c in encoder] == [c for ch in (32, 64, 128, 256, 512, 512, 512) for c in (ch, ch)]
+    assert [c.kernel_size[0] for c in encoder] == [k for k in (7, 5, 3, 3, 3, 3, 3) for _ in range(2)]
+
+
+@pytest.mark.parametrize("size", [(256, 80), (96, 64)])
+def test_any_size_and_batch_gives_bounded_depth_pyramid_and_pose(size):
+    torch.manual_seed(0)
+    W, H = size
+    depth_net, pose_net = DepthNet(size, width=0.25), PoseNet(size, width=0.25)
+    for batch in (1, 3):
+        image = torch.rand(batch, 3, H, W)
+        pyramid = depth_net(image)
+        assert [tuple(d.shape) for d in pyramid] == [(batch, 1, -(-H // 2**s), -(-W // 2**s)) for s in range(4)]
+        assert all(((d > 0.5) & (d < 100.0)).all() for d in pyramid)
+        assert pose_net(image, torch.rand(batch, 3, H, W)).shape == (batch, 6)
+
+
+def test_wrong_input_size_is_a_clear_error():
+    net = DepthNet((256, 80), width=0.25)
+    with pytest.raises(ValueError, match="256x80"):
+        net(torch.rand(1, 3, 64, 64))
+
+
+@pytest.mark.parametrize("norm", ["none", "batch"])
+def test_replicate_padding_has_no_fake_border(norm):
+    """A uniform image has no edges. With replicate padding every layer's output stays uniform,
+    so the depth is the same in every pixel; zero padding invents a border the network responds to."""
+    torch.manual_seed(0)
+    image = torch.full((1, 3, 80, 256), 0.7)
+    spreads = {}
+    for padding in ("zeros", "replicate"):
+        torch.manual_seed(0)
+        net = DepthNet((256, 80), width=0.25, norm=norm, padding=padding).eval()
+        with torch.no_grad():
+            depth = net(image)[0]
+        spreads[padding] = float(depth.max() - depth.min())
+    assert spreads["replicate"] < 1e-4 * 100.0
+    assert spreads["zeros"] > 100 * max(spreads["replicate"], 1e-6)
+
+
+def test_padding_comes_from_the_config_and_old_configs_default_to_zeros():
+    config = resolve_config("cpu", overrides=["model.padding=replicate"])
+    depth_net, pose_net = build_models(config)
+    assert {c.padding_mode for c in convs(depth_net)} == {"replicate"}
+    assert {c.padding_mode for c in convs(pose_net)} == {"replicate"}
+    del config["model"]["padding"]  # a checkpoint written before the option existed
+    depth_net, _ = build_models(config)
+    assert {c.padding_mode for c in convs(depth_net)} == {"zeros"}
+    with pytest.raises(ValueError, match="padding"):
+        DepthNet((64, 32), padding="reflect")
