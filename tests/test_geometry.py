@@ -124,6 +124,16 @@ def test_sample_image_integer_positions_are_exact():
     assert not inside.any() and (out == 0).all()
 
 
+def test_sample_image_counts_only_positions_with_all_four_taps_inside():
+    """The outer half pixel is outside: zero padding darkens a sample there by up to half."""
+    image = torch.ones(1, 1, 3, 4)
+    pix = torch.tensor([[-0.3, 0.0, 3.0, 3.2, 1.5, 1.5], [1.0, 1.0, 1.0, 1.0, -0.2, 2.0]]).view(1, 2, 1, 6)
+    sampled, inside = sample_image(image, pix)
+    assert inside.view(-1).tolist() == [False, True, True, False, False, True]
+    torch.testing.assert_close(sampled.view(-1)[[1, 2, 5]], torch.ones(3))
+    assert float(sampled.view(-1)[0]) == pytest.approx(0.7)  # the darkened sample no loss may use
+
+
 def test_stereo_warp_of_constant_disparity_is_a_shift():
     torch.manual_seed(0)
     right = torch.rand(1, 3, 6, 20)

@@ -20,6 +20,7 @@ from undeepvo.losses.terms import (
     stereo_disparities,
     temporal_losses,
 )
+from undeepvo.losses.photometric import masked_photometric_loss
 from undeepvo.losses.undeepvo import UnDeepVOLoss
 from undeepvo.config import DEFAULT_CONFIG
 
@@ -67,6 +68,43 @@ def test_spatial_photometric_is_minimal_at_gt_depth(scene):
         dl, dr = stereo_disparities(scene["d_left_k"] * s, scene["d_right_k"] * s, scene["K"], scene["baseline"])
         values[s] = float(spatial_photometric_loss(scene["left_k"], scene["right_k"], dl, dr)[0])
     assert_minimum_at_gt(values, "spatial photometric")
+
+
+def test_photometric_loss_ignores_what_was_sampled_outside_the_view():
+    """Values synthesised at invalid pixels reach neither the loss nor its gradient, not even
+    through the 3x3 SSIM windows of their valid neighbours (with zeros there, the border strip
+    that leaves the other view was pulled towards depths that bring it into view)."""
+    torch.manual_seed(0)
+    target = torch.rand(1, 3, 8, 12)
+    synthesized = (target + 0.05 * torch.randn_like(target)).clamp(0, 1)
+    valid = torch.ones(1, 1, 8, 12, dtype=torch.bool)
+    valid[..., :3] = False  # the left strip that maps outside the other view
+    other = synthesized.clone()
+    other[..., :3] = 0.0  # what bilinear sampling with zero padding returns there
+    a = masked_photometric_loss(synthesized, target, valid)
+    b = masked_photometric_loss(other, target, valid)
+    assert float(a) == float(b) and float(a) > 0
+    x = synthesized.clone().requires_grad_(True)
+    masked_photometric_loss(x, target, valid).backward()
+    assert (x.grad[..., :3] == 0).all() and (x.grad[..., 3:] != 0).any()
+
+
+def test_stereo_loss_at_gt_does_not_pull_the_out_of_view_strip(scene):
+    """On exact GT the gradient of the stereo loss w.r.t. log depth vanishes on the left image's
+    out-of-view strip and at its boundary column (before the strict mask, that column alone
+    pulled the strip towards far depths)."""
+    log_depth = scene["d_left_k"].log().clone().requires_grad_(True)
+    dl, dr = stereo_disparities(log_depth.exp(), scene["d_right_k"], scene["K"], scene["baseline"])
+    spatial_photometric_loss(scene["left_k"], scene["right_k"], dl, dr)[0].backward()
+    u = torch.arange(dl.shape[-1], dtype=dl.dtype).view(1, 1, 1, -1)
+    out_of_view = (u - dl) < 0
+    boundary = (u - dl >= 0) & (u - dl < 1)
+    grad = log_depth.grad
+    assert out_of_view.any() and boundary.any()
+    assert (grad[out_of_view] == 0).all()
+    # At the boundary column, no more than the interior's typical pull per pixel.
+    interior = ~out_of_view & ~boundary
+    assert float(grad[boundary].abs().mean()) < 3 * float(grad[interior].abs().mean())
 
 
 def test_disparity_consistency_is_minimal_when_both_views_agree(scene):

@@ -101,7 +101,7 @@ PRESETS: dict[str, dict] = {
     # 0.17) and one that used the image (Abs Rel 0.27, ratio 0.96 after 200 steps).
     "cpu": {
         "data": {"size": [256, 80]},
-        "model": {"width": 0.25, "pose_width": 0.5, "norm": "batch"},
+        "model": {"width": 0.25, "pose_width": 0.5, "norm": "batch", "padding": "replicate"},
         "train": {"batch_size": 4, "precision": "fp32", "checkpoint_every": 100, "val_every": 500, "image_every": 250},
     },
 }

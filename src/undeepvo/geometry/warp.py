@@ -130,7 +130,9 @@ def sample_image(image: torch.Tensor, pix: torch.Tensor) -> tuple[torch.Tensor, 
 
     Returns:
         ``(sampled, inside)``: ``(B, C, H, W)`` values (zeros outside) and a ``(B, 1, H, W)`` bool
-        mask of positions that fall inside the source image.
+        mask of positions whose four bilinear taps all lie in the source image
+        (``0 <= u <= W_s - 1``, ``0 <= v <= H_s - 1``). Positions in the outer half pixel are
+        outside: there the zero padding darkens the sample, and a loss would pull them inwards.
     """
     _check(image, "image", "(B, C, H, W)", 4)
     _check(pix, "pix", "(B, 2, H, W)", 4, 2)
@@ -139,7 +141,8 @@ def sample_image(image: torch.Tensor, pix: torch.Tensor) -> tuple[torch.Tensor, 
     gy = (2.0 * pix[:, 1] + 1.0) / Hs - 1.0
     grid = torch.stack([gx, gy], -1)
     sampled = F.grid_sample(image, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-    inside = (gx.abs() <= 1.0) & (gy.abs() <= 1.0)
+    u, v = pix[:, 0], pix[:, 1]
+    inside = (u >= 0) & (u <= Ws - 1) & (v >= 0) & (v <= Hs - 1)
     return sampled, inside.unsqueeze(1)
 
 

@@ -50,6 +50,26 @@ def photometric_error(synthesized: torch.Tensor, target: torch.Tensor, ssim_weig
     return ssim_weight * dssim + (1 - ssim_weight) * l1
 
 
+def masked_photometric_loss(synthesized, target, valid, ssim_weight: float = 0.85) -> torch.Tensor:
+    """Mean photometric error over the ``valid`` pixels of a synthesised view.
+
+    Invalid pixels (sampled from outside the other view) are replaced by the target before the
+    comparison. Otherwise the 3x3 SSIM windows of their valid neighbours would compare zeros
+    against the image: an error no depth can explain, whose gradient pulls the depth of the
+    out-of-view border strips towards values that bring them into view (too far, for forward
+    motion and for the stereo strip).
+
+    Args:
+        synthesized, target: ``(B, C, H, W)`` in [0, 1].
+        valid: ``(B, 1, H, W)`` bool.
+
+    Returns:
+        scalar.
+    """
+    filled = torch.where(valid, synthesized, target)
+    return masked_mean(photometric_error(filled, target, ssim_weight), valid)
+
+
 def masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Mean of ``values`` ``(B, C, H, W)`` over pixels where ``mask`` ``(B, 1, H, W)`` is true.
 

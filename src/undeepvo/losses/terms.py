@@ -24,7 +24,7 @@ from undeepvo.geometry.warp import (
     transform_points,
     warp_stereo,
 )
-from undeepvo.losses.photometric import masked_mean, photometric_error
+from undeepvo.losses.photometric import masked_mean, masked_photometric_loss
 
 # ---------------------------------------------------------------------------------------------
 # Spatial (stereo) terms
@@ -51,8 +51,8 @@ def spatial_photometric_loss(left, right, disp_left, disp_right, ssim_weight: fl
     """
     left_from_right, valid_l = warp_stereo(right, disp_left, target_is_left=True)
     right_from_left, valid_r = warp_stereo(left, disp_right, target_is_left=False)
-    loss = masked_mean(photometric_error(left_from_right, left, ssim_weight), valid_l) + masked_mean(
-        photometric_error(right_from_left, right, ssim_weight), valid_r
+    loss = masked_photometric_loss(left_from_right, left, valid_l, ssim_weight) + masked_photometric_loss(
+        right_from_left, right, valid_r, ssim_weight
     )
     return loss, left_from_right, right_from_left
 
@@ -116,7 +116,7 @@ def _temporal_one_way(image_target, depth_target, image_source, depth_source, T_
     sampled, inside = sample_image(torch.cat([image_source.float(), source_points], 1), pix)
     valid = inside & in_front
     synthesized, sampled_points = sampled[:, :3], sampled[:, 3:]
-    photo = masked_mean(photometric_error(synthesized, image_target.float(), ssim_weight), valid)
+    photo = masked_photometric_loss(synthesized, image_target.float(), valid, ssim_weight)
     # The paper's L_geo: the target's points transformed into the source frame against the
     # source's own points at the corresponding pixel (L1 over x, y, z).
     residual = (points_target_in_source - sampled_points).abs().sum(1, keepdim=True)
