@@ -30,7 +30,7 @@ class DemoOptions:
     test_sequences: tuple = ("09",)
     train_frames: int = 300
     test_frames: int = 600
-    steps: int = 650  # cpu-preset steps (~0.9 step/s on 2 cores at batch 4: ~12 min)
+    steps: int = 1000  # cpu-preset steps (~1.6 step/s on 2 idle cores at batch 4: ~10 min)
     preset: str = "cpu"
     overrides: list = field(default_factory=list)
     progress: bool = True

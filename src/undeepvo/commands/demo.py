@@ -21,7 +21,7 @@ def add_parser(sub) -> None:
     )
     p.add_argument("--out", default="demo_out", help="report folder (default: demo_out)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--steps", type=int, help="training steps (default 650: ~15 min in all on 2 cores)")
+    p.add_argument("--steps", type=int, help="training steps (default 1000: ~13 min in all on 2 idle cores)")
     p.add_argument("--long", action="store_true", help="a longer, better run: 4x the steps and more data")
     p.add_argument("--quick", action="store_true", help="a tiny smoke run (about a minute; numbers are meaningless)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="config override for training")

@@ -33,7 +33,7 @@ from undeepvo.utils.progress import Progress
 
 
 # Measured steps after which a time-budgeted run (re)plans its total number of steps.
-REPLAN_AT = (6, 20, 100)
+REPLAN_AT = (6, 20, 100, 300)
 
 
 def step_lr_factor(step: int, total_steps: int, every: float = 0.2) -> float:
