@@ -39,14 +39,11 @@ def conv(
     """
     if norm not in ("none", "batch"):
         raise ValueError(f"norm must be 'none' or 'batch', got {norm!r}")
-    mode = check_padding(padding)
-    if norm == "batch":
-        return nn.Sequential(
-            nn.Conv2d(in_ch, out_ch, kernel, stride, padding=kernel // 2, bias=False, padding_mode=mode),
-            nn.BatchNorm2d(out_ch),
-            act(inplace=True),
-        )
-    return nn.Sequential(nn.Conv2d(in_ch, out_ch, kernel, stride, padding=kernel // 2, padding_mode=mode), act(inplace=True))
+    batch = norm == "batch"
+    layers = [nn.Conv2d(in_ch, out_ch, kernel, stride, padding=kernel // 2, bias=not batch, padding_mode=check_padding(padding))]
+    if batch:
+        layers.append(nn.BatchNorm2d(out_ch))
+    return nn.Sequential(*layers, act(inplace=True))
 
 
 def normalize_images(x: torch.Tensor) -> torch.Tensor:

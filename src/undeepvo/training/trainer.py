@@ -307,7 +307,8 @@ class Trainer:
         planning = self.total_steps is None and minutes is not None
         bar = Progress(self.total_steps, "train", unit="step", enabled=self.show_progress)
         bar.n = self.step
-        samples, t_measure, measured_steps = 0, None, 0
+        samples, measured_steps = 0, 0
+        t_measure, n_measure = None, 0  # start of the current speed window (time, measured steps)
         try:
             while self.total_steps is None or self.step < self.total_steps:
                 self.dataset.set_epoch(self.epoch)
