@@ -3,20 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import re
 
-from undeepvo.errors import ConfigError
-
-_SIZE = re.compile(r"^\s*(\d+)\s*[xX]\s*(\d+)\s*$")
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    """``"416x128"`` -> ``(416, 128)``; anything else is a :class:`ConfigError`."""
-    match = _SIZE.match(text)
-    if not match:
-        raise ConfigError(f"--size must look like WIDTHxHEIGHT, e.g. 416x128; got {text!r}")
-    return int(match.group(1)), int(match.group(2))
-
+from undeepvo.config import parse_size
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     from undeepvo.synth import DEFAULT_FRAMES, DEFAULT_TEST_SEQUENCES, DEFAULT_TRAIN_SEQUENCES  # no torch
@@ -39,6 +27,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--exposure-jitter", type=float, default=0.0, metavar="X",
                         help="amplitude of a smooth per-frame exposure change, e.g. 0.1 (default 0: off)")
     parser.add_argument("--workers", type=int, default=None, help="render threads (default: up to 2)")
+    parser.add_argument("--force", action="store_true",
+                        help="write into --out even if it is a non-empty folder that `undeepvo synth` did not make")
     parser.set_defaults(func=run)
     return parser
 
@@ -46,7 +36,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def run(args) -> int:
     from undeepvo.synth.writer import synthesize
 
-    size = parse_size(args.size)
+    size = parse_size(args.size, "--size")
     summary = synthesize(
         args.out,
         sequences=args.sequences,
@@ -56,6 +46,7 @@ def run(args) -> int:
         exposure_jitter=args.exposure_jitter,
         progress=True,
         workers=args.workers,
+        force=args.force,
     )
     n_seq = len(summary["sequences"])
     print(

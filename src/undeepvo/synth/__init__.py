@@ -2,13 +2,19 @@
 
 KITTI itself cannot be downloaded here, so training, tests and the demo run on this world:
 
-* :mod:`undeepvo.synth.world`: the procedural scene (Manhattan street grid, buildings, walls,
-  parked cars, poles, trees, fixed sun and sky) and a car-like route through it.
-* :mod:`undeepvo.synth.render`: a vectorised ray caster giving exact z-depth and textures that
-  are attached to world-space surfaces, band-limited by the pixel footprint and lit by a fixed
-  Lambertian sun, so brightness constancy holds between views.
-* :mod:`undeepvo.synth.writer`: :func:`synthesize`, which writes images, depth, calibration,
-  timestamps, poses and a ``synth.json`` manifest.
+* :mod:`undeepvo.synth.route`: the drive, planned like KITTI moves: city blocks with 90-degree
+  corners and red lights, suburban bends and S-curves, highway stretches, lane changes, a speed
+  profile with stops and smooth accelerations, and the camera riding the terrain.
+* :mod:`undeepvo.synth.world`: the scene built around the route: roads and side streets,
+  buildings, walls, trees, poles and parked cars lining them (oriented along curved roads),
+  rolling terrain (:mod:`~undeepvo.synth.terrain`), and in every other sequence moving traffic
+  (:mod:`~undeepvo.synth.traffic`).
+* :mod:`undeepvo.synth.render`: a vectorised ray caster giving exact z-depth, a mask of moving
+  objects, and textures attached to surfaces, band-limited by the pixel footprint and lit by a
+  fixed Lambertian sun, so brightness constancy holds between views; :func:`cast_rays` for any
+  rays (a lidar).
+* :mod:`undeepvo.synth.writer`: :func:`synthesize`, which writes images, depth, moving-object
+  masks, calibration, timestamps, poses and a ``synth.json`` manifest.
 
 The dataset defaults below are plain constants; everything else is imported on first use, so
 that ``import undeepvo.synth`` (e.g. by the CLI's argument parser) does not pull in torch.
@@ -22,9 +28,11 @@ DEFAULT_FRAMES = 200  # per sequence, at 10 Hz
 DEFAULT_SIZE = (416, 128)  # (width, height)
 
 _LAZY = {
+    "cast_rays": "render",
     "render_frame": "render",
     "render_stereo": "render",
     "render_views": "render",
+    "render_views_with_mask": "render",
     "stereo_poses": "render",
     "CAMERA_HEIGHT_M": "world",
     "FRAME_RATE_HZ": "world",
@@ -32,6 +40,8 @@ _LAZY = {
     "World": "world",
     "build_route": "world",
     "build_world": "world",
+    "has_traffic": "world",
+    "PROFILES": "route",
     "BASELINE_M": "writer",
     "LEFT_COLOUR_OFFSET_M": "writer",
     "MANIFEST_NAME": "writer",

@@ -6,13 +6,19 @@ For each sequence ``NN`` under ``out_dir``::
     sequences/NN/image_3/000000.png ...   right colour camera (cam3)
     sequences/NN/depth_2/000000.png ...   exact z-depth of cam2's pixel centres, KITTI 16-bit PNG
                                           (metres x 256; 0 for sky and beyond 80 m)
+    sequences/NN/dynamic_2/000000.png ... uint8 mask of cam2: 255 where the pixel shows a moving
+                                          vehicle, 0 elsewhere (all 0 in sequences without traffic).
+                                          Photometric checks with exact depth and poses hold only
+                                          where it is 0: moving things break the static-scene warp.
     sequences/NN/calib.txt                P0..P3 (rectified, KITTI-like) and Tr
     sequences/NN/times.txt                0.1 s steps
     poses/NN.txt                          T_w_cam0 per frame, frame-0 coordinates
 
 and, written last, ``synth.json``: the manifest (seed, size, sequences, frame counts,
-``train_sequences`` / ``test_sequences`` split, version). A dataset without a manifest is
-incomplete (:func:`read_manifest` says so).
+``train_sequences`` / ``test_sequences`` split, version, and per sequence in ``sequence_info``:
+its frames per driving profile, its length, and how many moving vehicles it has). A dataset
+without a manifest is incomplete (:func:`read_manifest` says so). Frame ``k`` shows the world at
+time ``k / 10`` s (``times.txt``), which is where the moving vehicles are.
 
 Camera rig (as in KITTI, cam0 is the reference): ``P_i = K [I | -c_i]`` with centres
 ``c_0 = 0``, ``c_1 = (0.54, 0, 0)``, ``c_2 = (0.06, 0, 0)``, ``c_3 = (0.60, 0, 0)`` metres, so the
@@ -46,12 +52,16 @@ from undeepvo.data.kitti import (
 from undeepvo.errors import ConfigError, DataError
 from undeepvo.geometry.camera import Camera
 from undeepvo.synth import DEFAULT_FRAMES, DEFAULT_SIZE, DEFAULT_TEST_SEQUENCES, DEFAULT_TRAIN_SEQUENCES
-from undeepvo.synth.render import render_views, stereo_poses, to_uint8
-from undeepvo.utils.progress import Progress
+from undeepvo.synth.render import render_views_with_mask, stereo_poses, to_uint8
+from undeepvo.synth.route import PROFILES
 from undeepvo.synth.world import FRAME_RATE_HZ, build_world, exposure_schedule
+from undeepvo.utils.paths import check_dataset_output, partial_manifest_name
+from undeepvo.utils.progress import Progress
 
 SYNTH_FORMAT = "undeepvo-synth"
-SYNTH_VERSION = 1
+SYNTH_VERSION = 2  # 2: KITTI-like motion (curved roads, stops, hills), moving traffic, dynamic_2 masks
+DYNAMIC_FOLDER = "dynamic_2"
+DYNAMIC_VALUE = 255  # mask value of pixels showing a moving vehicle
 MANIFEST_NAME = "synth.json"
 FOCAL_PER_WIDTH = 0.58  # fx / W, as KITTI's 718.9 px at 1241 px
 BASELINE_M = 0.54
@@ -142,7 +152,8 @@ def _write_sequence(out_dir, sequence: str, frames: int, size=DEFAULT_SIZE, seed
         on_frame: optional callable ``(done, total)`` called as frames finish.
 
     Returns:
-        ``{"frames": n, "seconds": s}``.
+        ``{"frames": n, "seconds": s, "info": {...}}``, ``info`` as in the manifest's
+        ``sequence_info``.
     """
     root = Path(out_dir)
     seq_dir = root / "sequences" / sequence
@@ -152,20 +163,22 @@ def _write_sequence(out_dir, sequence: str, frames: int, size=DEFAULT_SIZE, seed
     write_calib(seq_dir / "calib.txt", projection_matrices(camera), TR_VELO_TO_CAM0)
     write_times(seq_dir / "times.txt", np.arange(frames) / FRAME_RATE_HZ)
     write_poses(root / "poses" / f"{sequence}.txt", route.kitti_poses())
-    folders = [seq_dir / "image_2", seq_dir / "image_3", seq_dir / "depth_2"]
+    folders = [seq_dir / "image_2", seq_dir / "image_3", seq_dir / "depth_2", seq_dir / DYNAMIC_FOLDER]
     for folder in folders:
         _clear_frames(folder)
     gains = exposure_schedule(seed, sequence, frames, exposure_jitter)
 
     def render_and_write(k: int) -> None:
         T = stereo_poses(route.T_world_cam0[k], LEFT_COLOUR_OFFSET_M, BASELINE_M)
-        rgb, depth = render_views(world, T, camera, exposure=float(gains[k]))
+        rgb, depth, moving = render_views_with_mask(world, T, camera, exposure=float(gains[k]),
+                                                    time=k / FRAME_RATE_HZ)
         images = to_uint8(rgb)
         name = f"{k:06d}.png"
         # Level 1 PNG compression: ~6x faster to write than the default, ~20% larger files.
         write_image(folders[0] / name, images[0], compress_level=1)
         write_image(folders[1] / name, images[1], compress_level=1)
         write_depth_png(folders[2] / name, depth[0].numpy(), compress_level=1)
+        write_image(folders[3] / name, moving[0].numpy().astype(np.uint8) * DYNAMIC_VALUE, compress_level=1)
 
     done = 0
     if workers > 1:
@@ -180,7 +193,13 @@ def _write_sequence(out_dir, sequence: str, frames: int, size=DEFAULT_SIZE, seed
             done += 1
             if on_frame:
                 on_frame(done, frames)
-    return {"frames": frames, "seconds": time.perf_counter() - start}
+    steps = np.linalg.norm(np.diff(route.T_world_cam0[:, :3, 3], axis=0), axis=1)
+    info = {
+        "profile_frames": {p: int((route.profile == i).sum()) for i, p in enumerate(PROFILES)},
+        "distance_m": round(float(steps.sum()), 1),
+        "moving_vehicles": len(world.traffic),
+    }
+    return {"frames": frames, "seconds": time.perf_counter() - start, "info": info}
 
 
 def _settings(seed: int, size, exposure_jitter: float) -> dict:
@@ -189,18 +208,19 @@ def _settings(seed: int, size, exposure_jitter: float) -> dict:
             "exposure_jitter": float(exposure_jitter)}
 
 
-def _kept_sequences(root: Path, settings: dict, rewriting) -> tuple[dict, set]:
-    """Sequences of an earlier run into ``root`` that this run keeps: ``({name: frames}, test names)``.
+def _kept_sequences(root: Path, settings: dict, rewriting) -> tuple[dict, set, dict]:
+    """Sequences of an earlier run into ``root`` that this run keeps:
+    ``({name: frames}, test names, {name: sequence info})``.
 
     Raises:
         ConfigError: they were made with other settings (one root holds one world seed and size).
     """
     if not (root / MANIFEST_NAME).is_file():
-        return {}, set()
+        return {}, set(), {}
     try:
         old = read_manifest(root)
     except DataError:
-        return {}, set()  # unreadable: the earlier run's sequences are simply not listed any more
+        return {}, set(), {}  # unreadable: the earlier run's sequences are simply not listed any more
     kept = {name: n for name, n in old.get("frames", {}).items() if name not in rewriting}
     differs = {key: (old.get(key), value) for key, value in settings.items() if old.get(key) != value}
     if kept and differs:
@@ -209,12 +229,13 @@ def _kept_sequences(root: Path, settings: dict, rewriting) -> tuple[dict, set]:
             f"{root} already holds synthetic sequences {' '.join(sorted(kept))} made with {what}; "
             "write to another folder, or use the same settings"
         )
-    return kept, set(old.get("test_sequences", [])) & set(kept)
+    info = {name: value for name, value in old.get("sequence_info", {}).items() if name in kept}
+    return kept, set(old.get("test_sequences", [])) & set(kept), info
 
 
 def synthesize(out_dir, sequences=None, frames: int = DEFAULT_FRAMES, size=DEFAULT_SIZE, seed: int = 0,
                exposure_jitter: float = 0.0, progress: bool = True, workers: int | None = None,
-               test_sequences=None) -> dict:
+               test_sequences=None, force: bool = False) -> dict:
     """Write a synthetic stereo dataset in the KITTI odometry layout.
 
     The output is a pure function of the arguments (byte-identical files for the same seed);
@@ -236,6 +257,9 @@ def synthesize(out_dir, sequences=None, frames: int = DEFAULT_FRAMES, size=DEFAU
             on a shared machine, busy-waiting intra-op threads are far slower than this.
         test_sequences: which names form the held-out split in the manifest; default
             :data:`DEFAULT_TEST_SEQUENCES`.
+        force: write into ``out_dir`` even when it is a non-empty folder that is not a synthetic
+            dataset, or holds sequences its manifest does not list (refused otherwise, see
+            :func:`undeepvo.utils.paths.check_dataset_output`).
 
     Returns:
         Summary: ``out``, ``manifest``, ``sequences`` and ``frames`` (written by this call),
@@ -244,6 +268,7 @@ def synthesize(out_dir, sequences=None, frames: int = DEFAULT_FRAMES, size=DEFAU
 
     Raises:
         ConfigError: bad arguments, or ``out_dir`` holds sequences made with other settings.
+        OutputPathError: ``out_dir`` is not ours to write (without ``force``), a file or read-only.
     """
     sequences = list(DEFAULT_TRAIN_SEQUENCES + DEFAULT_TEST_SEQUENCES) if sequences is None else list(sequences)
     test_sequences = set(DEFAULT_TEST_SEQUENCES if test_sequences is None else test_sequences)
@@ -251,17 +276,25 @@ def synthesize(out_dir, sequences=None, frames: int = DEFAULT_FRAMES, size=DEFAU
     _check_arguments(sequences, frames, size, seed, exposure_jitter, workers)
     workers = workers or max(1, min(2, os.cpu_count() or 1))
     root = Path(out_dir)
+    check_dataset_output(root, "--out", manifest=MANIFEST_NAME, format=SYNTH_FORMAT, force=force,
+                         parts={n: [f"sequences/{n}", f"poses/{n}.txt"] for n in sequences}, what="synthetic dataset")
     root.mkdir(parents=True, exist_ok=True)
     settings = _settings(seed, size, exposure_jitter)
-    kept_frames, kept_test = _kept_sequences(root, settings, sequences)
+    kept_frames, kept_test, kept_info = _kept_sequences(root, settings, sequences)
     manifest_path = root / MANIFEST_NAME
-    manifest_path.unlink(missing_ok=True)  # until we finish, the dataset is visibly incomplete
+    # Until we finish the dataset is visibly incomplete; the partial marker lets a rerun recognise it.
+    partial_path = root / partial_manifest_name(MANIFEST_NAME)
+    partial_path.write_text(json.dumps({"format": SYNTH_FORMAT, **settings, "status": "incomplete",
+                                        "sequences": sorted(set(kept_frames) | set(sequences))}) + "\n")
+    manifest_path.unlink(missing_ok=True)
     start = time.perf_counter()
+    info = dict(kept_info)
     with _torch_threads(1):
         for name in sequences:
             with Progress(frames, f"sequence {name}", unit="frame", enabled=progress) as bar:
-                _write_sequence(root, name, frames, size, seed, exposure_jitter, workers,
-                                lambda done, total: bar.update(done - bar.n))
+                written = _write_sequence(root, name, frames, size, seed, exposure_jitter, workers,
+                                          lambda done, total: bar.update(done - bar.n))
+            info[name] = written["info"]
     seconds = time.perf_counter() - start
 
     all_frames = {**kept_frames, **{name: int(frames) for name in sequences}}
@@ -280,10 +313,13 @@ def synthesize(out_dir, sequences=None, frames: int = DEFAULT_FRAMES, size=DEFAU
         "camera": {"fx": camera.fx, "fy": camera.fy, "cx": camera.cx, "cy": camera.cy},
         "baseline_m": BASELINE_M,
         "depth_png": {"camera": 2, "scale": DEPTH_SCALE, "max_m": DEPTH_MAX_M},
+        "dynamic_png": {"camera": 2, "folder": DYNAMIC_FOLDER, "moving": DYNAMIC_VALUE, "static": 0},
+        "sequence_info": {name: info[name] for name in names if name in info},
     }
     tmp = manifest_path.with_name(MANIFEST_NAME + ".tmp")
     tmp.write_text(json.dumps(manifest, indent=2) + "\n")
     os.replace(tmp, manifest_path)
+    partial_path.unlink(missing_ok=True)
     total = frames * len(sequences)
     return {
         "out": str(root),
