@@ -1,22 +1,40 @@
 """The main job end to end: synthesize -> train -> infer -> evaluate -> report.
 
-Every stage calls the same library function as its CLI command, and the report lists those
-commands, so each number in it can be reproduced stage by stage. Training runs a fixed number of
-steps (not a wall-clock budget) so that a second run with the same seed, on the same machine and
-thread count, gives the same numbers.
+Every stage is a list of ``undeepvo`` command-line arguments (:meth:`DemoOptions.stages`), and
+the demo runs exactly those lists through the CLI. The report's reproduce section prints the
+same lists, so a copied command writes the same files as the demo did (a test runs them).
+Paths in the commands are the ``--out`` folder as given: a relative ``--out`` gives commands
+that reproduce the run from any folder. Training runs a fixed number of steps (not a
+wall-clock budget), so a second run with the same seed, on the same machine and thread count,
+gives the same numbers.
+
+The report is written twice from the same files: ``report.md`` (readable on a code host) and
+``report.html`` (one self-contained file: tables, turns, interactive top view, depth strips and
+the video of the held-out sequence, opened with a double click and no network).
 """
 
 from __future__ import annotations
 
 import json
+import shlex
 import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from undeepvo.errors import UndeepvoError
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One CLI command of the demo: ``undeepvo *argv``; ``kind`` groups stages for timings."""
+
+    kind: str
+    argv: tuple[str, ...]
+
+    def command(self) -> str:
+        """The shell command, quoted so that it can be pasted as it is."""
+        return shlex.join(("undeepvo", *self.argv))
 
 
 @dataclass
@@ -34,161 +52,157 @@ class DemoOptions:
     preset: str = "cpu"
     overrides: list = field(default_factory=list)
     progress: bool = True
+    video: bool = True  # the held-out sequence as image | depth | top view (needs the [video] extra)
 
-    def commands(self, out: Path) -> list[str]:
-        """The CLI commands equivalent to each stage (shell-quoted)."""
-        import shlex
+    def paths(self) -> dict[str, Path]:
+        out = Path(self.out)
+        return {"out": out, "data": out / "data", "run": out / "run", "infer": out / "infer", "eval": out / "eval"}
 
-        data, run = out / "data", out / "run"
+    def stages(self) -> list[Stage]:
+        """Every stage as the ``undeepvo`` arguments the demo runs, in order."""
+        p = self.paths()
+        data, run, infer, evaluation = (str(p[k]) for k in ("data", "run", "infer", "eval"))
         size = f"{self.size[0]}x{self.size[1]}"
-        sets = "".join(f" --set {shlex.quote(o)}" for o in self.overrides)
-        cmds = [
-            f"undeepvo synth --out {data} --sequences {' '.join(self.train_sequences)} --frames {self.train_frames} --size {size} --seed {self.seed}",
-            f"undeepvo synth --out {data} --sequences {' '.join(self.test_sequences)} --frames {self.test_frames} --size {size} --seed {self.seed}",
-            f"undeepvo train --data {data} --preset {self.preset} --out {run} --steps {self.steps}"
-            f" --set train.seed={self.seed}{sets}",
+        quiet = () if self.progress else ("--no-progress",)
+        stages = [
+            Stage("synth", ("synth", "--out", data, "--sequences", *self.train_sequences, "--frames",
+                            str(self.train_frames), "--size", size, "--seed", str(self.seed))),
+            Stage("synth", ("synth", "--out", data, "--sequences", *self.test_sequences, "--frames",
+                            str(self.test_frames), "--size", size, "--seed", str(self.seed))),
         ]
+        sets = [f"train.seed={self.seed}", f"data.train_sequences={json.dumps(list(self.train_sequences))}",
+                f"data.val_sequences={json.dumps(list(self.test_sequences))}", *self.overrides]
+        stages.append(Stage("train", ("train", "--data", data, "--preset", self.preset, "--out", run,
+                                      "--steps", str(self.steps), *(a for s in sets for a in ("--set", s)), *quiet)))
+        checkpoint = f"{run}/checkpoints/last.pt"
         for s in self.test_sequences:
-            cmds += [
-                f"undeepvo infer {data}/sequences/{s} --checkpoint {run}/checkpoints/last.pt --out {out}/infer/{s}",
-                f"undeepvo eval odom --gt {data}/poses/{s}.txt --est {out}/infer/{s}/poses.txt --json {out}/eval/odom_{s}.json --plots {out}/eval",
-                f"undeepvo eval depth --gt {data}/sequences/{s}/depth_2 --pred {out}/infer/{s}/depth --json {out}/eval/depth_{s}.json",
+            video = ("--video", f"{infer}/{s}/video.mp4") if self.video else ()
+            stages += [
+                Stage("infer", ("infer", f"{data}/sequences/{s}", "--checkpoint", checkpoint, "--out", f"{infer}/{s}",
+                                *video, *quiet)),
+                Stage("eval", ("eval", "odom", "--gt", f"{data}/poses/{s}.txt", "--est", f"{infer}/{s}/poses.txt",
+                               "--json", f"{evaluation}/odom_{s}.json", "--plots", evaluation)),
+                Stage("eval", ("eval", "depth", "--gt", f"{data}/sequences/{s}/depth_2", "--pred", f"{infer}/{s}/depth",
+                               "--json", f"{evaluation}/depth_{s}.json")),
             ]
-        return cmds
+        return stages
+
+    def commands(self) -> list[str]:
+        """:meth:`stages` as shell commands (what the report prints)."""
+        return [stage.command() for stage in self.stages()]
 
 
-def _stage(name: str, index: int, total: int) -> None:
+def _heading(name: str, index: int, total: int) -> None:
     print(f"\n== [{index}/{total}] {name}", flush=True)
+
+
+def run_stage(stage: Stage) -> None:
+    """Run one stage through the CLI, exactly as its printed command would."""
+    from undeepvo.cli import main
+
+    print(f"$ {stage.command()}", flush=True)
+    code = main(list(stage.argv))
+    if code != 0:
+        raise UndeepvoError(f"demo stage failed (exit {code}): {stage.command()}")
 
 
 def run_demo(opts: DemoOptions) -> dict:
     """Run every stage; returns the summary dict that is also written to ``OUT/summary.json``."""
-    from undeepvo.config import resolve_config
     from undeepvo.data.kitti import read_poses
-    from undeepvo.evaluation.depth import evaluate_depth_files
-    from undeepvo.evaluation.odometry import evaluate_odometry
-    from undeepvo.evaluation.plots import save_odometry_plots
-    from undeepvo.evaluation.report import format_depth_table, format_odometry_table, write_json
-    from undeepvo.inference.odometry import run_sequence
-    from undeepvo.synth import synthesize
-    from undeepvo.training.trainer import train
+    from undeepvo.evaluation.turns import turn_summary
 
-    out = Path(opts.out)
+    p = opts.paths()
+    out, data, run = p["out"], p["data"], p["run"]
     out.mkdir(parents=True, exist_ok=True)
-    data, run = out / "data", out / "run"
+    stages = opts.stages()
     timings = {}
-    stages = 5
+    headings = {"synth": "synthesize the stereo world (KITTI layout, exact GT)",
+                "train": f"train the {opts.preset} preset for {opts.steps} steps",
+                "infer": "monocular inference on the held-out sequence(s)" + (", with video" if opts.video else ""),
+                "eval": "evaluate (KITTI devkit relative error, ATE; depth metrics without scaling)"}
+    total = len(headings) + 1
+    for index, kind in enumerate(headings, 1):
+        _heading(headings[kind], index, total)
+        started = time.perf_counter()
+        chosen = [s for s in stages if s.kind == kind]
+        if kind == "synth":
+            synth_info = _synthesize_cached(chosen, data)
+        else:
+            if kind == "train" and run.exists():
+                shutil.rmtree(run)  # a fresh run every time: the demo proves reproducibility
+            for stage in chosen:
+                run_stage(stage)
+        timings[f"{kind}_s"] = time.perf_counter() - started
 
-    _stage("synthesize the stereo world (KITTI layout, exact GT)", 1, stages)
-    t = time.perf_counter()
-    synth_info = _synthesize_cached(synthesize, data, opts)
-    timings["synth_s"] = time.perf_counter() - t
-
-    _stage(f"train the {opts.preset} preset for {opts.steps} steps", 2, stages)
-    t = time.perf_counter()
-    if run.exists():
-        shutil.rmtree(run)  # a fresh run every time: the demo proves reproducibility
-    overrides = [f'data.root="{data}"', f"train.seed={opts.seed}",
-                 f"data.train_sequences={json.dumps(list(opts.train_sequences))}",
-                 f"data.val_sequences={json.dumps(list(opts.test_sequences))}", *opts.overrides]
-    config = resolve_config(opts.preset, overrides=overrides)
-    train_summary = train(config, run, steps=opts.steps, progress=opts.progress)
-    timings["train_s"] = time.perf_counter() - t
-    checkpoint = run / "checkpoints" / "last.pt"
-
-    _stage("monocular inference on the held-out sequence(s)", 3, stages)
-    t = time.perf_counter()
-    infer_info = {}
-    for s in opts.test_sequences:
-        infer_info[s] = run_sequence(data / "sequences" / s, checkpoint, out / "infer" / s, progress=opts.progress)
-    timings["infer_s"] = time.perf_counter() - t
-
-    _stage("evaluate (KITTI devkit relative error, ATE; depth metrics without scaling)", 4, stages)
-    t = time.perf_counter()
-    gt = {s: read_poses(data / "poses" / f"{s}.txt") for s in opts.test_sequences}
-    est = {s: read_poses(out / "infer" / s / "poses.txt") for s in opts.test_sequences}
-    odom = evaluate_odometry(gt, est)
-    write_json(out / "eval" / "odom.json", odom)
-    plots = save_odometry_plots(gt, est, odom, out / "eval", align="se3")
-    depth = {}
-    for s in opts.test_sequences:
-        depth[s] = evaluate_depth_files(data / "sequences" / s / "depth_2", out / "infer" / s / "depth")
-        write_json(out / "eval" / f"depth_{s}.json", depth[s])
-    timings["eval_s"] = time.perf_counter() - t
-
-    _stage("write the report", 5, stages)
-    samples = _depth_samples(data, out, opts.test_sequences[0])
-    odom_table = format_odometry_table(odom, align="se3")
-    depth_tables = {s: format_depth_table(r) for s, r in depth.items()}
+    _heading("write the report", total, total)
+    seqs = list(opts.test_sequences)
+    odom = {s: _read_json(out / "eval" / f"odom_{s}.json") for s in seqs}
+    depth = {s: _read_json(out / "eval" / f"depth_{s}.json") for s in seqs}
+    infer = {s: _read_json(out / "infer" / s / "infer.json") for s in seqs}
+    gt = {s: read_poses(data / "poses" / f"{s}.txt") for s in seqs}
+    est = {s: read_poses(out / "infer" / s / "poses.txt") for s in seqs}
+    turns = {s: odom[s]["turns"][s] for s in seqs}  # eval odom's per-turn table
     summary = {
         "options": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(opts).items()},
         "synth": synth_info,
-        "train": train_summary,
-        "odometry": {s: {k: odom["sequences"][s][k] for k in ("t_rel", "r_rel", "segments", "path_length_m")}
-                     | {"ate_se3": odom["sequences"][s]["ate"]["se3"]["rmse"],
-                        "ate_sim3": odom["sequences"][s]["ate"]["sim3"]["rmse"],
-                        "sim3_scale": odom["sequences"][s]["ate"]["sim3"]["scale"]}
-                     for s in opts.test_sequences},
-        "depth": {s: r["metrics"] for s, r in depth.items()},
+        "train": _read_json(run / "summary.json"),
+        "odometry": {s: {k: odom[s]["sequences"][s][k] for k in ("t_rel", "r_rel", "segments", "path_length_m")}
+                     | {"ate_se3": odom[s]["sequences"][s]["ate"]["se3"]["rmse"],
+                        "ate_sim3": odom[s]["sequences"][s]["ate"]["sim3"]["rmse"],
+                        "sim3_scale": odom[s]["sequences"][s]["ate"]["sim3"]["scale"],
+                        "turns": turn_summary(turns[s])}
+                     for s in seqs},
+        "depth": {s: depth[s]["metrics"] for s in seqs},
+        "video": {s: infer[s]["video"] for s in seqs},
         "timings_s": timings,
-        "commands": opts.commands(out),
+        "commands": [stage.command() for stage in stages],
     }
+    from undeepvo.evaluation.report import write_json
+
     write_json(out / "summary.json", summary)
-    report = _write_report(out, opts, summary, odom_table, depth_tables, plots, samples, infer_info)
+    samples = _depth_samples(data, out, seqs[0])
+    report = _write_markdown(out, opts, summary, odom, depth, turns, samples)
+    html_report = _write_html(out, opts, summary, odom, depth, gt, est, samples)
     print("\n" + summary_table(summary))
-    print(f"\nreport: {report}")
+    print(f"\nreport: {report}\n        {html_report} (self-contained: open it in a browser)")
     return summary
 
 
-def _synthesize_cached(synthesize, data: Path, opts: DemoOptions) -> dict:
-    """Synthesize train and test sequences, reusing an identical earlier world (same manifest)."""
-    wanted = {"seed": opts.seed, "size": list(opts.size), "train": list(opts.train_sequences),
-              "test": list(opts.test_sequences), "train_frames": opts.train_frames, "test_frames": opts.test_frames}
+def _read_json(path: Path) -> dict:
+    if not path.is_file():
+        raise UndeepvoError(f"{path}: the demo stage that writes it did not")
+    return json.loads(path.read_text())
+
+
+def _synthesize_cached(stages: list[Stage], data: Path) -> dict:
+    """Run the synth stages, unless ``data`` holds a world that exactly these commands made."""
+    wanted = {"commands": [list(s.argv) for s in stages]}
     stamp = data / "demo_world.json"
-    if stamp.is_file() and json.loads(stamp.read_text()) == wanted:
-        print(f"reusing the identical synthetic world in {data}")
+    if stamp.is_file() and json.loads(stamp.read_text()) == wanted and (data / "synth.json").is_file():
+        print(f"reusing the identical synthetic world in {data} (made by the same commands)")
         return {**wanted, "reused": True}
     if data.exists():
         shutil.rmtree(data)
-    synthesize(data, sequences=list(opts.train_sequences), frames=opts.train_frames, size=tuple(opts.size),
-               seed=opts.seed, progress=opts.progress, test_sequences=list(opts.test_sequences))
-    synthesize(data, sequences=list(opts.test_sequences), frames=opts.test_frames, size=tuple(opts.size),
-               seed=opts.seed, progress=opts.progress, test_sequences=list(opts.test_sequences))
+    for stage in stages:
+        run_stage(stage)
     stamp.write_text(json.dumps(wanted, indent=2) + "\n")
     return {**wanted, "reused": False}
 
 
-def _depth_samples(data: Path, out: Path, seq: str, count: int = 3) -> list[Path]:
-    """Image | predicted depth | GT depth strips for a few frames of the test sequence."""
-    import matplotlib
+def _depth_samples(data: Path, out: Path, seq: str, count: int = 3) -> list[tuple[str, Path]]:
+    """Image | predicted depth | GT depth strips of a few frames: ``[(caption, PNG path)]``."""
+    from undeepvo.data.kitti import write_image
+    from undeepvo.evaluation.html import depth_strips_from_files
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from undeepvo.data.kitti import read_depth_png, read_image
-    from undeepvo.utils.visualize import depth_to_png_array
-
-    images = sorted((data / "sequences" / seq / "image_2").glob("*.png"))
-    picks = [images[i] for i in np.linspace(0, len(images) - 1, count).astype(int)]
+    folder = data / "sequences" / seq
     written = []
-    for path in picks:
-        gt = read_depth_png(data / "sequences" / seq / "depth_2" / path.name)
-        pred = np.load(out / "infer" / seq / "depth" / f"{path.stem}.npy")
-        vmax = 80.0
-        fig, axes = plt.subplots(3, 1, figsize=(8, 7.5))
-        for ax, img, title in zip(
-            axes,
-            [read_image(path), depth_to_png_array(pred, vmax), depth_to_png_array(gt, vmax)],
-            [f"sequence {seq}, frame {path.stem}", "predicted depth (metric, no scaling)", "ground-truth depth"],
-        ):
-            ax.imshow(img)
-            ax.set_title(title, fontsize=9)
-            ax.axis("off")
-        fig.tight_layout()
-        target = out / "eval" / f"depth_sample_{seq}_{path.stem}.png"
-        fig.savefig(target, dpi=90)
-        plt.close(fig)
-        written.append(target)
+    strips = depth_strips_from_files(folder / "depth_2", out / "infer" / seq / "depth", image_dir=folder / "image_2",
+                                     count=count)
+    for caption, strip in strips:
+        target = out / "eval" / f"depth_sample_{seq}_{caption.split()[-1]}.png"
+        write_image(target, strip)
+        written.append((f"sequence {seq}, {caption}: image, predicted depth (metric, no scaling), ground truth",
+                        target))
     return written
 
 
@@ -200,22 +214,48 @@ def summary_table(summary: dict) -> str:
     ]
     for s, o in summary["odometry"].items():
         d = summary["depth"][s]
+        t_rel, r_rel = (float("nan") if v is None else v for v in (o["t_rel"], o["r_rel"]))  # NaN is null in JSON
         lines.append(
-            f"{s:<6}{o['t_rel']:>10.3f}{o['r_rel']:>18.3f}{o['ate_se3']:>13.3f}{o['sim3_scale']:>12.4f}"
+            f"{s:<6}{t_rel:>10.3f}{r_rel:>18.3f}{o['ate_se3']:>13.3f}{o['sim3_scale']:>12.4f}"
             f"{d['abs_rel']:>9.4f}{d['sq_rel']:>8.4f}{d['rmse']:>8.3f}{d['a1']:>8.4f}"
         )
     lines.append("(depth: no scale alignment; t_rel/r_rel: KITTI devkit; sim3 scale = 1 means correct absolute scale)")
     return "\n".join(lines)
 
 
-def _write_report(out: Path, opts, summary, odom_table, depth_tables, plots, samples, infer_info) -> Path:
-    rel = lambda p: Path(p).relative_to(out).as_posix()  # noqa: E731
+def _training_line(opts: DemoOptions, summary: dict) -> str:
     t = summary["train"]
+    return (f"Training: preset `{opts.preset}`, {t['step']} steps in {t['seconds'] / 60:.1f} min "
+            f"({t['samples_per_s']:.2f} samples/s), seed {opts.seed}.")
+
+
+def _timings_line(summary: dict) -> str:
+    return "Timings (s): " + ", ".join(f"{k} {v:.0f}" for k, v in summary["timings_s"].items())
+
+
+def _where_to_run(opts: DemoOptions) -> str:
+    if Path(opts.out).is_absolute():
+        return ""
+    return f" Run them from the folder that holds `{Path(opts.out).parts[0]}` (the paths are relative to it)."
+
+
+def _video_line(info: dict) -> str:
+    return (f"{info['frames']} frames, {info['width']}x{info['height']} at {info['fps']:g} frames/s, "
+            f"{info['duration_s']:.1f} s, {info['bytes'] / 1e6:.2f} MB")
+
+
+def _write_markdown(out: Path, opts, summary, odom, depth, turns, samples) -> Path:
+    from undeepvo.evaluation.report import format_depth_table, format_odometry_table
+    from undeepvo.evaluation.turns import format_turn_table
+
+    rel = lambda p: Path(p).relative_to(out).as_posix()  # noqa: E731
     md = [
         "# undeepvo demo report",
         "",
         "UnDeepVO trained without labels on stereo pairs of a synthetic KITTI-layout world, then run "
-        "monocularly on held-out sequences. Ground truth is used only for this evaluation.",
+        "monocularly on held-out sequences. Ground truth is used only for this evaluation. "
+        "The same report as one self-contained page, with the video and an interactive top view: "
+        "[report.html](report.html).",
         "",
         "## Summary",
         "",
@@ -223,26 +263,83 @@ def _write_report(out: Path, opts, summary, odom_table, depth_tables, plots, sam
         summary_table(summary),
         "```",
         "",
-        f"Training: preset `{opts.preset}`, {t['step']} steps in {t['seconds'] / 60:.1f} min "
-        f"({t['samples_per_s']:.2f} samples/s), seed {opts.seed}.",
+        _training_line(opts, summary),
         "",
         "## Odometry (KITTI devkit relative error; ATE after SE(3) alignment, i.e. no scale correction)",
         "",
-        "```",
-        odom_table,
-        "```",
-        "",
     ]
-    for p in plots:
-        md += [f"![{Path(p).stem}]({rel(p)})", ""]
+    for s in odom:
+        md += ["```", format_odometry_table(odom[s], align="se3"), "```", ""]
+        md += [f"![trajectory_{s}](eval/trajectory_{s}.png)", "", f"![errors_{s}](eval/errors_{s}.png)", ""]
+        md += ["```", format_turn_table(turns[s], f"turns of sequence {s} (heading change, deg; + = right turn)"),
+               "```", ""]
+        video = summary["video"][s]
+        if video:
+            md += [f"Video of sequence {s} (image | depth | top view so far): [{rel(video['path'])}]"
+                   f"({rel(video['path'])}), {_video_line(video)}.", ""]
     md += ["## Depth (no median scaling: metric depth as predicted)", ""]
-    for s, table in depth_tables.items():
-        md += [f"Sequence {s}:", "", "```", table, "```", ""]
-    for p in samples:
-        md += [f"![{Path(p).stem}]({rel(p)})", ""]
-    md += ["## Reproduce", "", "Each stage as a CLI command (what `undeepvo demo` ran):", "", "```"]
+    for s, result in depth.items():
+        md += [f"Sequence {s}:", "", "```", format_depth_table(result), "```", ""]
+    for caption, path in samples:
+        md += [f"![{path.stem}]({rel(path)})", "", caption, ""]
+    md += ["## Reproduce", "", f"Each stage as a CLI command (exactly what `undeepvo demo` ran).{_where_to_run(opts)}",
+           "", "```"]
     md += summary["commands"]
-    md += ["```", "", "Timings (s): " + ", ".join(f"{k} {v:.0f}" for k, v in summary["timings_s"].items()), ""]
+    md += ["```", "", _timings_line(summary), ""]
     path = out / "report.md"
     path.write_text("\n".join(md))
     return path
+
+
+def _summary_rows(summary: dict) -> list[list]:
+    from undeepvo.evaluation.html import Num, esc
+
+    rows = []
+    for s, o in summary["odometry"].items():
+        d = summary["depth"][s]
+        src = "summary.json"
+        rows.append([esc(s)] + [Num(o[k], digits, src, f"odometry/{s}/{k}") for k, digits in
+                                (("t_rel", 3), ("r_rel", 3), ("ate_se3", 3), ("sim3_scale", 4))]
+                    + [Num(o["turns"]["sign_correct"], 0, src, f"odometry/{s}/turns/sign_correct"),
+                       Num(o["turns"]["turns"], 0, src, f"odometry/{s}/turns/turns")]
+                    + [Num(d[k], digits, src, f"depth/{s}/{k}") for k, digits in
+                       (("abs_rel", 4), ("sq_rel", 4), ("rmse", 3), ("a1", 4))])
+    return rows
+
+
+def _write_html(out: Path, opts, summary, odom, depth, gt, est, samples) -> Path:
+    from undeepvo.evaluation.html import (
+        depth_sections,
+        esc,
+        metrics_table,
+        odometry_sections,
+        page,
+        video_section,
+        write_page,
+    )
+
+    header = ["sequence", "t_rel (%)", "r_rel (deg/100m)", "ATE se3 (m)", "sim3 scale", "turns right way", "turns",
+              "Abs Rel", "Sq Rel", "RMSE (m)", "d<1.25"]
+    caption = ("UnDeepVO's Table I layout: KITTI devkit relative error, ATE after SE(3) alignment (no scale "
+               "correction; a sim3 scale of 1 means a correct absolute scale), depth with no scaling")
+    parts = ["<h2>Summary</h2>", metrics_table(header, _summary_rows(summary), "summary", caption),
+             f"<p>{esc(_training_line(opts, summary).replace('`', ''))}</p>"]
+    for s, info in summary["video"].items():
+        if info:
+            parts += [f"<h2>Sequence {esc(s)}: what the camera saw</h2>",
+                      video_section(info["path"], out, sequence=s, fps=info["fps"],
+                                    caption=f"sequence {s}: image | predicted depth | top view so far "
+                                            f"(blue estimate, red ground truth); {_video_line(info)}")]
+    for s in odom:
+        plots = {name: (out / "eval" / f"{name}.png").read_bytes() for name in (f"trajectory_{s}", f"errors_{s}")}
+        parts += odometry_sections(odom[s], gt, est, f"eval/odom_{s}.json", "se3", plots,
+                                   heading=f"Odometry: sequence {s}")
+    strips = [(caption, path.read_bytes()) for caption, path in samples]
+    parts += depth_sections(depth, {s: f"eval/depth_{s}.json" for s in depth}, strips)
+    where = esc(_where_to_run(opts).replace("`", ""))
+    parts += ["<h2>Reproduce</h2>", f"<p>Each stage as a CLI command (exactly what undeepvo demo ran).{where}</p>",
+              "<pre>" + esc("\n".join(summary["commands"])) + "</pre>",
+              f'<p class="sub">{esc(_timings_line(summary))}</p>']
+    subtitle = ("UnDeepVO trained without labels on stereo pairs of a synthetic KITTI-layout world, then run "
+                "monocularly on the held-out sequence(s); ground truth is used only for this evaluation.")
+    return write_page(out / "report.html", page("undeepvo demo report", parts, subtitle))
