@@ -15,16 +15,17 @@ import sys
 # loss) the cpu preset trained at 2.8 instead of 5.5 samples/s on 2 idle cores. The ray caster of
 # ``synth`` is the exception: run beside other work on a small CPU, spinning threads made it
 # collapse (19 -> 0.3-0.7 frames/s), so it waits passively. An explicit OMP_WAIT_POLICY wins.
-if len(sys.argv) > 1 and sys.argv[1] == "synth":
+if len(sys.argv) > 1 and sys.argv[1] in ("synth", "synth-raw"):
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse  # noqa: E402
 import importlib
+import signal
 
 from undeepvo import __version__  # noqa: E402
-from undeepvo.errors import UndeepvoError  # noqa: E402
+from undeepvo.errors import Interrupted, UndeepvoError  # noqa: E402
 
-COMMANDS = ["synth", "train", "infer", "eval", "demo", "bench", "export"]
+COMMANDS = ["synth", "synth_raw", "train", "infer", "eval", "prepare", "demo", "bench", "export"]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -45,21 +46,51 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised like Ctrl-C so that every ``finally`` runs (temporary outputs are removed)."""
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated
+
+
 def main(argv=None) -> int:
+    """Run one command; returns the exit status.
+
+    0: done. 2: an error the user can fix, printed as one line. 130 / 143: stopped by SIGINT /
+    SIGTERM (``train`` first finishes its step and writes a checkpoint, and says so).
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    previous = _install_sigterm()
     try:
         result = args.func(args)
+    except Interrupted as exc:  # a clean stop, not an error
+        print(f"undeepvo {args.command}: {exc}", file=sys.stderr)
+        return exc.exit_code
     except UndeepvoError as exc:
         print(f"undeepvo {args.command}: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f"undeepvo {args.command}: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        terminated = isinstance(exc, Terminated)
+        print(f"undeepvo {args.command}: interrupted by {'SIGTERM' if terminated else 'SIGINT'}", file=sys.stderr)
+        return 143 if terminated else 130
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
     return int(result or 0)
+
+
+def _install_sigterm():
+    """Turn SIGTERM into :class:`Terminated` (the default kills without a word or any cleanup).
+    Returns the previous handler, or None where handlers cannot be set (not the main thread)."""
+    try:
+        return signal.signal(signal.SIGTERM, _raise_terminated)
+    except ValueError:
+        return None
 
 
 if __name__ == "__main__":

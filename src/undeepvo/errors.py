@@ -9,6 +9,11 @@ class DataError(UndeepvoError):
     """A file or folder is missing, unreadable or malformed. The message names the file (and line)."""
 
 
+class OutputPathError(DataError):
+    """An output path would overwrite an input or something undeepvo did not write, or cannot be
+    written (a file where a folder is expected, a read-only folder). Raised before writing anything."""
+
+
 class ConfigError(UndeepvoError):
     """A configuration key or value is unknown or invalid."""
 
@@ -19,6 +24,14 @@ class CheckpointError(UndeepvoError):
 
 class TrainingDiverged(UndeepvoError):
     """Too many consecutive non-finite losses; the last good checkpoint is kept."""
+
+
+class Interrupted(UndeepvoError):
+    """A signal (SIGINT, SIGTERM) stopped the command cleanly; ``exit_code`` is 128 + the signal number."""
+
+    def __init__(self, message: str, exit_code: int):
+        super().__init__(message)
+        self.exit_code = exit_code
 
 
 def where(path, line=None) -> str:
