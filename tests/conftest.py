@@ -39,7 +39,7 @@ def tiny_checkpoint(tmp_path) -> Path:
     """An inference checkpoint of randomly initialised tiny networks at 64x32."""
     from undeepvo.geometry.camera import Camera
     from undeepvo.models import build_models
-    from undeepvo.training.checkpoint import save_model_checkpoint
+    from undeepvo.models.checkpoint import save_model_checkpoint
 
     torch.manual_seed(0)
     config = tiny_config()

@@ -14,7 +14,8 @@ from pathlib import Path
 import pytest
 
 from undeepvo.bench import (
-    _PEAK_RSS,
+    FAST_VARIANT,
+    INT8_VARIANT,
     ONNX_VARIANT,
     TARGETS,
     TORCH_VARIANTS,
@@ -38,10 +39,22 @@ def assert_model_report(report: dict, batch: int):
     for key in ("pose_hz", "depth_hz", "full_hz", "peak_rss_mb"):
         assert positive_finite(report[key]), (key, report[key])
     names = {(v["variant"], v["batch"]) for v in report["variants"]}
-    expected = {(name, b) for name in [*TORCH_VARIANTS, ONNX_VARIANT] for b in (1, batch)}
-    assert names == expected
+    # bf16 is skipped, with its reason, on CPUs without bf16 kernels (AVX2), where it takes minutes a call.
+    skipped = set(report["skipped"])
+    assert skipped <= {name for name, (precision, _) in TORCH_VARIANTS.items() if precision == "bf16"}
+    assert all("no bf16 kernels" in reason for reason in report["skipped"].values())
+    expected = {(name, b) for name in [*TORCH_VARIANTS, ONNX_VARIANT, INT8_VARIANT] if name not in skipped for b in (1, batch)}
+    assert names == expected | {(FAST_VARIANT, 1)}  # the fast path streams single frames
     for v in report["variants"]:
         assert all(positive_finite(v[k]) for k in ("pose_hz", "depth_hz", "full_hz", "pose_ms", "depth_ms", "full_ms")), v
+    fast = next(v for v in report["variants"] if v["variant"] == FAST_VARIANT)
+    assert positive_finite(fast["latency_ms"]) and fast["workers"] >= 1 and fast["precision"] == "int8"
+    assert set(report["peak_rss_mb_by_variant"]) >= {ONNX_VARIANT, INT8_VARIANT, FAST_VARIANT}
+    handoff = report["onnx_handoff"]
+    for mode in ("spin", "no_spin"):
+        h = handoff[mode]
+        assert h["implied_full_hz"] == pytest.approx(1 / (1 / h["pose_hz"] + 1 / h["depth_hz"]))
+        assert h["full_over_implied"] == pytest.approx(h["full_hz"] / h["implied_full_hz"])
     best = next(v for v in report["variants"] if v["variant"] == report["best_variant"] and v["batch"] == 1)
     assert best["full_hz"] == report["full_hz"] == max(v["full_hz"] for v in report["variants"] if v["batch"] == 1)
     for net in ("pose", "depth", "full"):
@@ -64,9 +77,10 @@ def test_quick_bench_cli_writes_the_documented_json(tmp_path, capsys):
     assert_model_report(result, batch=2)
     assert result["model"]["preset"] == "cpu" and result["model"]["width"] == 0.25 and result["model"]["size"] == [64, 32]
     assert positive_finite(result["matmul_peak_gflops"]) and positive_finite(result["matmul_peak_gflops_bf16"])
-    assert set(result["train_samples_per_s"]) == {"fp32", "bf16", "channels_last"}
-    assert all(positive_finite(v) for v in result["train_samples_per_s"].values())
-    assert result["train"]["size"] == [64, 32] and result["train"]["batch_size"] == 4
+    assert positive_finite(result["matmul_peak_gops_int8"])
+    train = result["training"]["cpu"]  # --quick: the cpu preset, eager only (no minutes of compiling)
+    assert positive_finite(train["eager_samples_per_s"]) and train["fast_samples_per_s"] is None
+    assert train["size"] == [64, 32] and train["batch_size"] == 4 and train["precision"] == "fp32"
     machine = result["machine"]
     assert machine["threads"] == 1 and machine["torch"] and machine["cpu"] is not None and machine["platform"]
     # The width is a choice: the other preset's model is reported beside it, at the same size.
@@ -81,7 +95,7 @@ def test_bench_of_a_checkpoint_uses_its_model(tiny_checkpoint):
     result = run_bench(checkpoint=tiny_checkpoint, quick=True, batch=2, threads=1, compare=False, train=False)
     assert result["model"]["checkpoint"] == str(tiny_checkpoint)
     assert result["model"]["size"] == [64, 32] and result["model"]["width"] == 0.125
-    assert "comparison" not in result and "train_samples_per_s" not in result
+    assert "comparison" not in result and "training" not in result
     assert positive_finite(result["peak_rss_mb"])
 
 
@@ -92,7 +106,7 @@ def test_bench_refuses_a_size_the_checkpoint_was_not_trained_at(tiny_checkpoint)
 
 def test_cli_bench_bad_size_is_one_clear_error(capsys):
     assert main(["bench", "--quick", "--size", "416by128"]) == 2
-    assert "size must be WxH" in capsys.readouterr().err
+    assert "--size must look like WIDTHxHEIGHT" in capsys.readouterr().err
 
 
 def test_parse_size():
@@ -108,9 +122,8 @@ def test_peak_rss_is_the_child_process_own():
     must report only the child's own memory."""
     own_rss_kib = int(re.search(r"VmRSS:\s+(\d+)", Path("/proc/self/status").read_text()).group(1))
     assert own_rss_kib > 150 * 1024  # torch is imported here
-    bare_child = _PEAK_RSS + "import json\npeak, source = peak_kib()\nprint(json.dumps({'peak_kib': peak}))\n"
-    child_mb = peak_rss_mb(bare_child, {})
-    assert 1 < child_mb < 100  # a bare Python interpreter
+    child_mb = peak_rss_mb({"backend": "none"})
+    assert 1 < child_mb < 100  # a bare Python interpreter: the probe imports no package __init__
 
 
 def test_seconds_per_call_runs_warmup_calibration_and_repeats():

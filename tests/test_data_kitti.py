@@ -100,9 +100,21 @@ def test_real_mono_poses_parse_and_match_the_official_gt():
 
 
 @needs_mono01
-def test_real_unlabelled_calib_is_rejected_naming_line_1():
-    path = MONO01 / "calib.txt"  # the repo author dropped the "P0:" labels
-    with pytest.raises(DataError, match=rf"{_re(path)}:1: expected 'KEY: numbers'"):
+def test_real_unlabelled_calib_reads_as_p0_p1():
+    calib = read_calib(MONO01 / "calib.txt")  # the repo author dropped the "P0:" labels
+    assert sorted(calib.P) == ["P0", "P1"]
+    assert calib.P["P0"][0, 0] == pytest.approx(718.856)
+    assert calib.baseline(0, 1) == pytest.approx(0.5372, abs=1e-4)  # KITTI 00-02's grey pair
+
+
+def test_unlabelled_calib_rows_must_not_be_mixed_or_repeated(tmp_path):
+    path = tmp_path / "calib.txt"
+    row = " ".join(["7.0e+02", "0", "6.0e+02", "0", "0", "7.0e+02", "1.8e+02", "0", "0", "0", "1", "0"])
+    path.write_text(f"P0: {row}\n{row}\n")
+    with pytest.raises(DataError, match=_re(path) + ":2: mixes labelled"):
+        read_calib(path)
+    path.write_text(f"P0: {row}\nP0: {row}\n")
+    with pytest.raises(DataError, match=_re(path) + ":2: P0 appears twice"):
         read_calib(path)
 
 
@@ -271,7 +283,7 @@ def test_calib_line_without_colon(tmp_path):
     seq = make_sequence(tmp_path)
     path = seq / "calib.txt"
     _replace_line(path, 4, "P3 " + " ".join(["1.0"] * 12))
-    with pytest.raises(DataError, match=_re(path) + ":4: expected 'KEY: numbers'"):
+    with pytest.raises(DataError, match=_re(path) + ":4: mixes labelled"):
         KittiSequence(tmp_path, "00")
 
 

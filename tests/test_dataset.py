@@ -87,6 +87,9 @@ def root(tmp_path):
 
 
 def dataset(root, **kwargs) -> StereoPairDataset:
+    # These tests were written for reversal on and mirroring off; the mirror has its own tests below.
+    kwargs.setdefault("flip_prob", 0.0)
+    kwargs.setdefault("reverse_prob", 0.5)
     return StereoPairDataset(root, ["00"], size=NET, **kwargs)
 
 

@@ -447,3 +447,35 @@ def test_cli_eval_odom_reports_bad_input_in_one_line(tmp_path, capsys):
     assert main(["eval", "odom", "--gt", str(tmp_path / "gt.txt"), "--est", str(tmp_path / "est.txt")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("undeepvo eval: error:") and "8 poses" in err and "\n" not in err
+
+
+def test_motion_fit_recovers_a_known_gain_and_bias():
+    """An estimate that turns 0.7x as much as GT plus 0.05 deg/frame to the right, and moves
+    0.6x GT + 0.4 m a frame (the regression-to-the-mean pattern), is measured as exactly that."""
+    from undeepvo.evaluation.odometry import motion_fit_of
+    import torch
+
+    from undeepvo.geometry.pose import pose_vec_to_matrix
+
+    rng = np.random.default_rng(0)
+    n = 300
+    yaw_deg = rng.uniform(-3, 3, n)  # + = right: a positive rotation about camera y (down)
+    step = rng.uniform(0.0, 2.5, n)
+
+    def chain(yaw, forward):
+        vec = torch.zeros(n, 6, dtype=torch.float64)
+        vec[:, 2] = torch.from_numpy(forward)
+        vec[:, 4] = torch.from_numpy(np.radians(yaw))
+        poses = [np.eye(4)]
+        for rel in pose_vec_to_matrix(vec).numpy():
+            poses.append(poses[-1] @ rel)
+        return np.stack(poses)
+
+    gt, est = chain(yaw_deg, step), chain(0.7 * yaw_deg + 0.05, 0.6 * step + 0.4)
+    fit = motion_fit_of([(gt, est)])
+    assert fit["pairs"] == n
+    assert fit["yaw_gain"] == pytest.approx(0.7, abs=1e-6) and fit["yaw_bias_deg"] == pytest.approx(0.05, abs=1e-6)
+    assert fit["step_gain"] == pytest.approx(0.6, abs=1e-6) and fit["step_offset_m"] == pytest.approx(0.4, abs=1e-6)
+    assert fit["yaw_bias_deg_per_100m"] == pytest.approx(0.05 * n / step.sum() * 100, rel=1e-6)
+    perfect = motion_fit_of([(gt, gt)])
+    assert perfect["yaw_gain"] == pytest.approx(1.0) and abs(perfect["yaw_bias_deg"]) < 1e-9

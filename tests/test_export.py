@@ -159,7 +159,7 @@ def test_cli_export_end_to_end(tiny_checkpoint, tmp_path, capsys):
     ],
 )
 def test_cli_export_bad_arguments(tiny_checkpoint, tmp_path, capsys, extra, message):
-    assert main(["export", "--checkpoint", str(tiny_checkpoint), "--out", str(tmp_path), *extra]) == 2
+    assert main(["export", "--checkpoint", str(tiny_checkpoint), "--out", str(tmp_path / "out"), *extra]) == 2
     assert message in capsys.readouterr().err
 
 

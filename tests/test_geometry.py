@@ -114,6 +114,28 @@ def test_transform_points_identity_and_translation():
     torch.testing.assert_close(transform_points(T, pts) - pts, torch.tensor([1.0, -2.0, 3.0]).view(1, 3, 1, 1).expand_as(pts))
 
 
+def test_transform_points_rotates_with_r_not_its_transpose():
+    """Known values of a 90 deg turn about +y: a transposed rotation or a flipped sign fails here."""
+    pts = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 2.0, 5.0]]).T.reshape(1, 3, 1, 3)
+    T = pose_vec_to_matrix(torch.tensor([[0.5, 0.0, 1.0, 0.0, math.pi / 2, 0.0]]))  # R = Ry(90 deg), t = (0.5, 0, 1)
+    moved = transform_points(T, pts).reshape(3, 3).T
+    # Ry(90) maps x -> -z and z -> +x; then + t.
+    expected = torch.tensor([[0.5, 0.0, 0.0], [1.5, 0.0, 1.0], [5.5, 2.0, 1.0]])
+    torch.testing.assert_close(moved, expected, atol=1e-6, rtol=0)
+
+
+def test_transform_points_round_trip_and_batch_of_rotations():
+    torch.manual_seed(3)
+    vec = torch.cat([torch.randn(4, 3), 0.6 * (torch.rand(4, 3) - 0.5)], 1).double()
+    T = pose_vec_to_matrix(vec)
+    pts = torch.randn(4, 3, 5, 7, dtype=torch.float64)
+    back = transform_points(invert_se3(T), transform_points(T, pts))
+    torch.testing.assert_close(back, pts, atol=1e-12, rtol=0)
+    # Each batch element with its own T, as R p + t per pixel.
+    expected = torch.einsum("bij,bjhw->bihw", T[:, :3, :3], pts) + T[:, :3, 3, None, None]
+    torch.testing.assert_close(transform_points(T, pts), expected, atol=1e-12, rtol=0)
+
+
 def test_sample_image_integer_positions_are_exact():
     image = torch.arange(12.0).view(1, 1, 3, 4)
     pix = torch.stack(torch.meshgrid(torch.arange(4.0), torch.arange(3.0), indexing="xy"), 0)[None]

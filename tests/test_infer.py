@@ -19,14 +19,8 @@ from undeepvo.data.kitti import read_image, read_poses, read_times, write_calib,
 from undeepvo.errors import CheckpointError, ConfigError, DataError
 from undeepvo.geometry.camera import Camera
 from undeepvo.inference.engine import InferenceEngine
-from undeepvo.inference.io import (
-    camera_to_cam0,
-    open_source,
-    parse_intrinsics,
-    quaternion_to_rotation,
-    read_tum,
-    rotation_to_quaternion,
-)
+from undeepvo.geometry.pose import quaternion_to_rotation, rotation_to_quaternion
+from undeepvo.inference.io import camera_to_cam0, open_source, parse_intrinsics, read_tum
 from undeepvo.inference.odometry import Odometry, run_sequence
 
 MONO01 = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
@@ -86,7 +80,7 @@ def checkpoint(tmp_path, tiny_checkpoint) -> Path:
     test comparing trajectories could not tell one pair from another. Larger final weights give
     each pair its own, clearly non-zero, motion.
     """
-    from undeepvo.training.checkpoint import save_model_checkpoint
+    from undeepvo.models.checkpoint import save_model_checkpoint
 
     tiny = InferenceEngine.from_checkpoint(tiny_checkpoint)
     torch.manual_seed(1)
@@ -285,7 +279,7 @@ def test_refuses_a_checkpoint_whose_weights_do_not_match_its_config(tmp_path):
     from conftest import tiny_config
 
     from undeepvo.models import build_models
-    from undeepvo.training.checkpoint import save_model_checkpoint
+    from undeepvo.models.checkpoint import save_model_checkpoint
 
     depth_net, pose_net = build_models(tiny_config(width=0.125))
     path = save_model_checkpoint(tmp_path / "mismatch.pt", tiny_config(width=0.25), depth_net, pose_net,
@@ -329,13 +323,14 @@ def test_video_without_imageio_says_how_to_install_it(tmp_path, monkeypatch):
     video.write_bytes(b"\x00" * 64)
     monkeypatch.setitem(sys.modules, "imageio", None)  # import fails even where imageio is installed
     monkeypatch.setitem(sys.modules, "imageio.v3", None)
-    with pytest.raises(DataError, match=r"pip install imageio\[ffmpeg\]") as info:
+    with pytest.raises(DataError, match=r'pip install "undeepvo\[video\]"') as info:
         open_source(video)
     assert str(video) in str(info.value)
 
 
 def test_video_frames_through_a_stand_in_imageio(tmp_path, monkeypatch, engine):
-    # imageio is optional and absent here; a stand-in with its v3 API checks our side of the contract.
+    # A stand-in with imageio's v3 API checks our side of the contract (grey frames, fps, max_frames)
+    # without a codec; test_video.py decodes a real H.264 file.
     import types
 
     frames = [np.asarray(f) for f in panning_frames(5)]

@@ -6,7 +6,7 @@ import pytest
 import torch
 import torch.nn as nn
 
-from undeepvo.config import resolve_config
+from undeepvo.config import complete_config, resolve_config
 from undeepvo.models import build_models
 from undeepvo.models.depth_net import DepthNet
 from undeepvo.models.pose_net import PoseNet
@@ -78,7 +78,9 @@ def test_padding_comes_from_the_config_and_old_configs_default_to_zeros():
     assert {c.padding_mode for c in convs(depth_net)} == {"replicate"}
     assert {c.padding_mode for c in convs(pose_net)} == {"replicate"}
     del config["model"]["padding"]  # a checkpoint written before the option existed
-    depth_net, _ = build_models(config)
+    del config["model"]["pose_mirror_equivariant"]
+    depth_net, pose_net = build_models(complete_config(config))  # how every stored config is read
     assert {c.padding_mode for c in convs(depth_net)} == {"zeros"}
+    assert not pose_net.mirror_equivariant  # the legacy value, not today's default
     with pytest.raises(ValueError, match="padding"):
         DepthNet((64, 32), padding="reflect")

@@ -10,14 +10,13 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
 import torch
 
 from undeepvo.config import resolve_config
 from undeepvo.errors import CheckpointError, ConfigError, TrainingDiverged
-from undeepvo.training.checkpoint import load_checkpoint
+from undeepvo.models.checkpoint import load_checkpoint
 from undeepvo.training.trainer import Trainer, step_lr_factor, train
 
 TINY = [
@@ -145,13 +144,13 @@ def test_nan_guard_skips_then_stops_and_keeps_last_good_checkpoint(tiny_kitti, t
     assert good["step"] == 2
 
     trainer = Trainer(config, out, resume=True, progress=False)
-    real = trainer.compute_loss
+    real = trainer.step_fn.compute_loss
 
     def nan_loss(batch):
         total, terms, visuals, depths = real(batch)
         return total * float("nan"), terms, visuals, depths
 
-    trainer.compute_loss = nan_loss
+    trainer.step_fn.compute_loss = nan_loss  # the step the trainer runs (training/step.py)
     with pytest.warns(RuntimeWarning, match="non-finite"), pytest.raises(TrainingDiverged, match="3 consecutive non-finite"):
         trainer.run(steps=10)
     kept = load_checkpoint(out / "checkpoints" / "last.pt")

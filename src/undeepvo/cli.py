@@ -36,13 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"undeepvo {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
-        try:
-            module = importlib.import_module(f"undeepvo.commands.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"undeepvo.commands.{name}":
-                continue  # command not built yet
-            raise
-        module.add_parser(sub)
+        # No try/except: a command module missing from an installed package is a packaging error,
+        # and hiding the command would only move the surprise to the user.
+        importlib.import_module(f"undeepvo.commands.{name}").add_parser(sub)
     return parser
 
 

@@ -11,9 +11,13 @@ from __future__ import annotations
 
 import copy
 import json
+import re
+import math
+from dataclasses import dataclass
 from pathlib import Path
 
 from undeepvo.errors import ConfigError
+from undeepvo.utils.precision import PRECISIONS
 
 DEFAULT_CONFIG: dict = {
     "data": {
@@ -22,6 +26,11 @@ DEFAULT_CONFIG: dict = {
         # present, else every sequence except the validation ones.
         "train_sequences": None,
         "val_sequences": None,
+        # Train on the pairs (k, k+1) of a split list instead of whole sequences: a packaged split name
+        # ("eigen_zhou", "odom"; see undeepvo/data/splits), a folder holding train_files.txt, or a list
+        # file. Its lines name KITTI raw drives (DATE/DATE_drive_NNNN_sync under data.root) or odometry
+        # sequences. val_sequences then still names odometry sequences under data.root (raw: leave None).
+        "split": None,
         "size": [416, 128],  # network input (W, H); intrinsics are scaled to match
         "cameras": [2, 3],  # left, right camera indices: (2, 3) colour, (0, 1) grey
         "augment": True,
@@ -55,10 +64,19 @@ DEFAULT_CONFIG: dict = {
         # about lr per step, so these set how fast the heads can reach ~1 m and ~0.05 rad.
         "translation_scale": 1.0,
         "rotation_scale": 0.02,
+        # Mirror-equivariant pose network (models/pose_net.py): mirrored input, mirrored output, so it
+        # cannot fall into "every turn the same way". With exact depth and fp32, the plain network
+        # took 0 of 30 right turns of a held-out sequence the right way after 600 steps (all 78 left
+        # turns right); the equivariant one took all 108 right (benchmarks/turn_sign_experiment.py).
+        "pose_mirror_equivariant": True,
     },
     "loss": {
         "ssim_weight": 0.85,  # lambda_s: photometric = l_s (1 - SSIM) / 2 + (1 - l_s) L1
         "num_scales": 4,  # depth scales that receive the image losses
+        # Upsample every scale's depth to the input size and compute the image losses there (the
+        # paper's last stage, used for fine-tuning: `undeepvo train --finetune CKPT`). Off: each
+        # scale is compared with images downsampled to its own size.
+        "full_resolution": False,
         "spatial_photometric": 1.0,  # left-right photometric consistency, both directions
         "disparity_consistency": 1.0,  # L1 between each disparity map and the other one warped to it
         "pose_consistency": 1.0,  # |x_l - x_r| * lambda_p + |phi_l - phi_r| * lambda_o
@@ -80,6 +98,9 @@ DEFAULT_CONFIG: dict = {
         "minutes": None,  # wall-clock budget; the schedule is then planned from measured speed
         "precision": "fp32",  # fp32 | bf16 (CPU/GPU autocast) | fp16 (GPU, with GradScaler)
         "channels_last": False,
+        # torch.compile the loss (training/step.py): "auto" (runs of at least 3000 steps or 30
+        # minutes: compiling takes 3-4 minutes on 2 cores and wins 1.23x a step), true or false.
+        "compile": "auto",
         "seed": 0,
         "grad_clip": 10.0,  # max global grad norm; None disables
         "max_bad_steps": 20,  # consecutive non-finite steps before training stops
@@ -87,8 +108,14 @@ DEFAULT_CONFIG: dict = {
         "log_every": 20,
         "image_every": 500,
         "val_every": 1000,
-        "val_frames": 60,  # frames per validation sequence (0: all)
+        "val_frames": 60,  # frames per validation sequence whose depth is scored (0: all)
+        # Frames per validation sequence whose trajectory is estimated and scored (0: all): turns
+        # and drift only show over a whole drive, and the pose network is cheap.
+        "val_pose_frames": 0,
         "threads": None,  # torch intra-op threads on CPU (None: torch's default)
+        # Checkpoint whose network weights start this run (fine-tuning: the optimizer, schedule and
+        # step start afresh). `undeepvo train --finetune CKPT` sets it and takes CKPT's config.
+        "init_from": None,
     },
 }
 
@@ -105,6 +132,22 @@ PRESETS: dict[str, dict] = {
         "train": {"batch_size": 4, "precision": "fp32", "checkpoint_every": 100, "val_every": 500, "image_every": 250},
     },
 }
+
+
+DEFAULT_SIZE = tuple(DEFAULT_CONFIG["data"]["size"])  # the paper's network input (W, H), and the synthetic world's images
+MIN_SIZE = 16
+_SIZE = re.compile(r"^\s*(\d+)\s*[xX]\s*(\d+)\s*$")
+
+
+def parse_size(text: str, name: str = "size") -> tuple[int, int]:
+    """``"416x128"`` -> ``(416, 128)`` (W, H); anything else is a :class:`ConfigError` naming ``name``."""
+    match = _SIZE.match(str(text))
+    if not match:
+        raise ConfigError(f"{name} must look like WIDTHxHEIGHT, e.g. 416x128; got {text!r}")
+    w, h = int(match.group(1)), int(match.group(2))
+    if w < MIN_SIZE or h < MIN_SIZE:
+        raise ConfigError(f"{name} must be at least {MIN_SIZE}x{MIN_SIZE}, got {text!r}")
+    return w, h
 
 
 def deep_merge(base: dict, override: dict, path: str = "") -> dict:
@@ -141,19 +184,44 @@ def parse_override(item: str) -> dict:
     return node
 
 
+# Keys added after checkpoints were first written, whose default today differs from what the code
+# did before they existed: a stored config without the key gets the old behaviour, not the new
+# default (other missing keys take their default, which is the old behaviour).
+LEGACY_VALUES = {("model", "pose_mirror_equivariant"): False}
+
+
+def complete_config(config: dict) -> dict:
+    """A stored (checkpoint) config with every key of today's :data:`DEFAULT_CONFIG`.
+
+    Keys it lacks take :data:`LEGACY_VALUES` where listed, else their default; keys it has are
+    kept. Unknown keys are an error, as everywhere.
+    """
+    base = copy.deepcopy(DEFAULT_CONFIG)
+    for (section, key), value in LEGACY_VALUES.items():
+        if key not in config.get(section, {}):
+            base[section][key] = value
+    return deep_merge(base, config)
+
+
 def resolve_config(preset: str = "paper", config_file=None, overrides=(), base: dict | None = None) -> dict:
-    """Build the resolved config dict (see module docstring)."""
-    if preset not in PRESETS:
+    """Build the resolved config dict (see module docstring); ``preset=None`` applies none to ``base``."""
+    if preset is not None and preset not in PRESETS:
         raise ConfigError(f"unknown preset '{preset}' (choose from {', '.join(PRESETS)})")
-    config = deep_merge(DEFAULT_CONFIG if base is None else base, PRESETS[preset])
+    config = deep_merge(DEFAULT_CONFIG if base is None else base, PRESETS[preset] if preset is not None else {})
     if config_file is not None:
         path = Path(config_file)
         try:
             loaded = json.loads(path.read_text())
         except FileNotFoundError:
             raise ConfigError(f"{path}: config file not found") from None
+        except IsADirectoryError:
+            raise ConfigError(f"{path}: --config is a folder; give a JSON file") from None
         except json.JSONDecodeError as exc:
             raise ConfigError(f"{path}:{exc.lineno}: invalid JSON ({exc.msg})") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"{path}: config file cannot be read ({type(exc).__name__})") from None
+        if not isinstance(loaded, dict):
+            raise ConfigError(f"{path}: a config file holds one JSON object, e.g. {{\"train\": {{\"lr\": 0.001}}}}")
         config = deep_merge(config, loaded)
     for item in overrides:
         config = deep_merge(config, parse_override(item))
@@ -161,16 +229,196 @@ def resolve_config(preset: str = "paper", config_file=None, overrides=(), base: 
     return config
 
 
+# -- the schema: a type and a range for every key -----------------------------------------------
+
+
+@dataclass(frozen=True)
+class Value:
+    """The type and the allowed range of one config value.
+
+    ``kind`` is ``"int"``, ``"float"`` (finite; ints accepted), ``"bool"``, ``"str"`` (non-empty),
+    ``"choice"`` (one of ``choices``, compared with type, so ``1`` is not ``true``) or ``"list"``
+    (of ``item``, ``length`` long or at least ``min_length``). ``low``/``high`` bound numbers,
+    excluded with ``low_open``/``high_open``. ``nullable``: ``null`` (None) is allowed, which is so
+    exactly where the default is None.
+    """
+
+    kind: str
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False
+    high_open: bool = False
+    choices: tuple = ()
+    nullable: bool = False
+    item: "Value | None" = None
+    length: int | None = None
+    min_length: int = 0
+
+    def describe(self, plural: bool = False) -> str:
+        """What the value must be, as the end of "KEY must be ..." (``plural``: of list items)."""
+        if self.kind == "choice":
+            text = "one of " + ", ".join(json.dumps(c) for c in self.choices)
+        elif self.kind == "list":
+            count = f"{self.length}" if self.length is not None else f"at least {self.min_length}"
+            text = f"a list of {count} {self.item.describe(plural=True)}" if self.item else "a list"
+        else:
+            nouns = {"int": ("an integer", "integers"), "float": ("a finite number", "finite numbers"),
+                     "bool": ("true or false", "booleans"), "str": ("a non-empty string", "non-empty strings")}
+            text = nouns[self.kind][plural]
+            bounds = []
+            if self.low is not None:
+                bounds.append(f"{'>' if self.low_open else '>='} {self.low:g}")
+            if self.high is not None:
+                bounds.append(f"{'<' if self.high_open else '<='} {self.high:g}")
+            if bounds:
+                text += " " + " and ".join(bounds)
+        return text + (", or null" if self.nullable else "")
+
+    def accepts(self, value) -> bool:
+        if value is None:
+            return self.nullable
+        if self.kind == "bool":
+            return isinstance(value, bool)
+        if self.kind in ("int", "float"):
+            if isinstance(value, bool) or not isinstance(value, (int, float) if self.kind == "float" else int):
+                return False
+            if not math.isfinite(value):
+                return False
+            if self.low is not None and (value < self.low or (self.low_open and value == self.low)):
+                return False
+            return self.high is None or not (value > self.high or (self.high_open and value == self.high))
+        if self.kind == "str":
+            return isinstance(value, str) and bool(value.strip())
+        if self.kind == "choice":
+            return any(type(value) is type(c) and value == c for c in self.choices)
+        if self.kind == "list":
+            if not isinstance(value, list):
+                return False
+            if (self.length is not None and len(value) != self.length) or len(value) < self.min_length:
+                return False
+            return self.item is None or all(self.item.accepts(v) for v in value)
+        raise ValueError(f"unknown schema kind {self.kind!r}")
+
+
+def _int(low=None, high=None, nullable=False) -> Value:
+    return Value("int", low, high, nullable=nullable)
+
+
+def _float(low=None, high=None, *, low_open=False, high_open=False, nullable=False) -> Value:
+    return Value("float", low, high, low_open, high_open, nullable=nullable)
+
+
+_POSITIVE = _float(0, low_open=True)
+_WEIGHT = _float(0)  # loss weights: 0 switches a term off
+_PROBABILITY = _float(0, 1)
+_BOOL = Value("bool")
+
+
+def _choice(*options) -> Value:
+    return Value("choice", choices=options)
+
+
+def _list(item: Value, length=None, min_length=0, nullable=False) -> Value:
+    return Value("list", item=item, length=length, min_length=min_length, nullable=nullable)
+
+
+SCHEMA: dict[str, dict[str, Value]] = {
+    "data": {
+        "root": Value("str", nullable=True),
+        "train_sequences": _list(Value("str"), min_length=1, nullable=True),
+        "val_sequences": _list(Value("str"), nullable=True),
+        "split": Value("str", nullable=True),
+        "size": _list(_int(16, 8192), length=2),
+        "cameras": _list(_int(0, 3), length=2),
+        "augment": _BOOL,
+        "photometric_prob": _PROBABILITY,
+        "rotation_aug": _BOOL,
+        "turn_fraction": _PROBABILITY,
+        "reverse_prob": _PROBABILITY,
+        "flip_prob": _PROBABILITY,
+        "cache": _BOOL,
+        "num_workers": _int(0),
+    },
+    "model": {
+        "width": _float(0, 16, low_open=True),
+        "pose_width": _float(0, 16, low_open=True, nullable=True),
+        "norm": _choice("none", "batch"),
+        "padding": _choice("zeros", "replicate"),
+        "min_depth": _POSITIVE,
+        "max_depth": _POSITIVE,
+        "translation_scale": _POSITIVE,
+        "rotation_scale": _POSITIVE,
+        "pose_mirror_equivariant": _BOOL,
+    },
+    "loss": {
+        "ssim_weight": _PROBABILITY,
+        "num_scales": _int(1, 4),
+        "full_resolution": _BOOL,
+        "spatial_photometric": _WEIGHT,
+        "disparity_consistency": _WEIGHT,
+        "pose_consistency": _WEIGHT,
+        "pose_lambda_p": _WEIGHT,
+        "pose_lambda_o": _WEIGHT,
+        "temporal_photometric": _WEIGHT,
+        "geometric_registration": _WEIGHT,
+        "relative_registration": _BOOL,
+        "smoothness": _WEIGHT,
+        "temporal_both_sides": _BOOL,
+    },
+    "train": {
+        "batch_size": _int(1),
+        "lr": _POSITIVE,
+        "betas": _list(_float(0, 1, high_open=True), length=2),
+        "lr_halvings_every": _float(0, 1, low_open=True),
+        "epochs": _int(1),
+        "steps": _int(1, nullable=True),
+        "minutes": _float(0, low_open=True, nullable=True),
+        "precision": _choice(*PRECISIONS),
+        "channels_last": _BOOL,
+        "compile": _choice("auto", True, False),
+        "seed": _int(0),
+        "grad_clip": _float(0, low_open=True, nullable=True),
+        "max_bad_steps": _int(1),
+        "checkpoint_every": _int(1),
+        "log_every": _int(1),
+        "image_every": _int(0),  # 0: no images
+        "val_every": _int(0),  # 0: validate at the end only
+        "val_frames": _int(0),  # 0: all frames
+        "val_pose_frames": _int(0),  # 0: all frames
+        "threads": _int(1, nullable=True),
+        "init_from": Value("str", nullable=True),
+    },
+}
+
+
+def _shown(value) -> str:
+    """A value as the user wrote it: JSON where possible (``nan`` for NaN, ``'abc'`` for text)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    if isinstance(value, str):
+        return repr(value)
+    try:
+        return json.dumps(value)
+    except (TypeError, ValueError):
+        return repr(value)
+
+
 def validate_config(config: dict) -> None:
-    """Check value ranges that would otherwise fail deep inside training."""
-    size = config["data"]["size"]
-    if not (isinstance(size, list) and len(size) == 2 and all(isinstance(s, int) and s >= 16 for s in size)):
-        raise ConfigError(f"data.size must be [W, H] with integers >= 16, got {size!r}")
-    if config["train"]["precision"] not in ("fp32", "bf16", "fp16"):
-        raise ConfigError(f"train.precision must be fp32, bf16 or fp16, got {config['train']['precision']!r}")
-    if not (isinstance(config["train"]["batch_size"], int) and config["train"]["batch_size"] >= 1):
-        raise ConfigError(f"train.batch_size must be a positive integer, got {config['train']['batch_size']!r}")
-    if not 1 <= config["loss"]["num_scales"] <= 4:
-        raise ConfigError(f"loss.num_scales must be 1..4, got {config['loss']['num_scales']!r}")
-    if config["model"]["width"] <= 0:
-        raise ConfigError(f"model.width must be positive, got {config['model']['width']!r}")
+    """Check every value against :data:`SCHEMA`, plus the relations between keys.
+
+    Keys missing from ``config`` are skipped (configs stored by older versions lack newer keys).
+
+    Raises:
+        ConfigError: one line naming the key, what it must be, and the value given.
+    """
+    for section, values in SCHEMA.items():
+        given = config.get(section, {})
+        for key, spec in values.items():
+            if key in given and not spec.accepts(given[key]):
+                raise ConfigError(f"{section}.{key} must be {spec.describe()}, got {_shown(given[key])}")
+    model, data = config.get("model", {}), config.get("data", {})
+    if "min_depth" in model and "max_depth" in model and not model["min_depth"] < model["max_depth"]:
+        raise ConfigError(f"model.min_depth must be < model.max_depth, got {model['min_depth']:g} and {model['max_depth']:g}")
+    cameras = data.get("cameras")
+    if cameras is not None and cameras[0] == cameras[1]:
+        raise ConfigError(f"data.cameras must name two different cameras (left, right), got {cameras}")

@@ -22,6 +22,7 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from undeepvo.config import DEFAULT_SIZE
 from undeepvo.errors import UndeepvoError
 
 
@@ -43,7 +44,7 @@ class DemoOptions:
 
     out: str = "demo_out"
     seed: int = 0
-    size: tuple = (416, 128)  # synthetic image size (KITTI's aspect ratio); the cpu preset trains at 256x80
+    size: tuple = DEFAULT_SIZE  # synthetic image size (KITTI's aspect ratio); the cpu preset trains at 256x80
     train_sequences: tuple = ("00", "01", "02", "03")
     test_sequences: tuple = ("09",)
     train_frames: int = 300

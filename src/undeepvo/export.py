@@ -6,7 +6,10 @@ An export folder holds
   the vector ``(tx, ty, tz, rx, ry, rz)`` of ``T_k_k1`` in metres and radians, ``R = Rz Ry Rx``;
 * ``depth.onnx`` / ``depth.pt``: ``image (B, 3, H, W) -> depth (B, 1, H, W)`` in metres, the finest
   scale only (the coarser training scales are dropped by :class:`FinestDepth`);
-* ``export.json``: the manifest (input size, training intrinsics, conventions, units).
+* ``export.json``: the manifest (input size, training intrinsics, conventions, units);
+* after ``undeepvo export --fast`` (ONNX only), the fast path: ``pose_int8.onnx`` and ``depth_int8.onnx``
+  (:mod:`undeepvo.export_quantize`), described in the manifest's ``"fast"`` section, run by
+  :class:`~undeepvo.inference.onnx_runtime.FastModels`.
 
 Images are RGB float32 in [0, 1], NCHW. The batch dimension is dynamic; ``H`` and ``W`` are fixed
 to the size the networks were trained at, because the pose network's fully connected layers and
@@ -21,6 +24,9 @@ Both formats refuse other input sizes with a message naming the expected and the
 :class:`~undeepvo.errors.UndeepvoError`), and a TorchScript file loaded on its own with
 ``torch.jit.load`` checks inside the graph (a ``torch.jit.Error`` carrying ``ValueError: ...``).
 The ONNX graph's fixed H/W makes ONNX Runtime itself refuse other sizes, less readably.
+
+The ONNX runtimes live in :mod:`undeepvo.inference.onnx_runtime` (no torch import) and are
+re-exported here.
 """
 
 from __future__ import annotations
@@ -35,13 +41,20 @@ import torch
 import torch.nn as nn
 
 from undeepvo import __version__
-from undeepvo.errors import CheckpointError, ConfigError, UndeepvoError
+from undeepvo.errors import CheckpointError, ConfigError
 from undeepvo.geometry.camera import Camera
+from undeepvo.inference.onnx_runtime import (  # noqa: F401  (re-exported: the runtimes of the files written here)
+    MANIFEST,
+    MANIFEST_FORMAT,
+    ExportedModels,
+    FastModels,
+    OnnxModels,
+    import_onnxruntime,
+    read_manifest,
+)
 
 FORMATS = ("onnx", "torchscript")
 SUFFIX = {"onnx": ".onnx", "torchscript": ".pt"}
-MANIFEST = "export.json"
-MANIFEST_FORMAT = "undeepvo-export"
 MANIFEST_VERSION = 1
 POSE_CONVENTION = "(tx,ty,tz,rx,ry,rz), T_k_k1, R = Rz Ry Rx"
 FOCAL_NOTE = (
@@ -122,11 +135,15 @@ def _quiet_export():
       on purpose (H and W are fixed; the scripted guards and :class:`ExportedModels` re-check);
     * DeprecationWarnings of TorchScript and of the TorchScript-based ONNX exporter (torch >= 2.9):
       both still work in the supported torch range, and TorchScript is the format libtorch (C++)
-      loads without Python.
+      loads without Python;
+    * the constant-folding note on the mirror flip of the pose input (see below).
     """
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", torch.jit.TracerWarning)
         warnings.simplefilter("ignore", DeprecationWarning)
+        # The mirror-equivariant pose network's left-right flip (a Slice with step -1) of an input
+        # cannot be folded into a constant; it is computed at run time, as it must be.
+        warnings.filterwarnings("ignore", message="Constant folding - Only steps=1", category=UserWarning)
         yield
 
 
@@ -147,24 +164,31 @@ def export_onnx(depth_net: nn.Module, pose_net: nn.Module, out_dir, opset: int |
     size = tuple(depth_net.size)
     frame_k, frame_k1 = _example_inputs(size)
     paths = {"pose": out_dir / "pose.onnx", "depth": out_dir / "depth.onnx"}
-    batch = {0: "batch"}
     jobs = (
         (pose_net, (frame_k, frame_k1), paths["pose"], ["frame_k", "frame_k1"], ["pose"]),
         (FinestDepth(depth_net), (frame_k,), paths["depth"], ["image"], ["depth"]),
     )
     for module, args, path, inputs, outputs in jobs:
-        try:
-            with _quiet_export():
-                torch.onnx.export(
-                    module.eval(), args, str(path), dynamo=False, opset_version=opset,
-                    input_names=inputs, output_names=outputs, dynamic_axes={name: batch for name in inputs + outputs},
-                )
-        except RuntimeError as exc:
-            if "opset" not in str(exc).lower():
-                raise
-            # An opset this torch cannot write (e.g. "Unsupported onnx_opset_version: 25").
-            raise ConfigError(f"ONNX export of {path.name} failed: {str(exc).splitlines()[0][:300]}") from None
+        export_module(module, args, path, inputs, outputs, opset)
     return paths
+
+
+def export_module(module: nn.Module, args: tuple, path, inputs: list[str], outputs: list[str], opset: int | None = None) -> Path:
+    """Write ``module`` (in eval mode, traced on ``args``) to the ONNX file ``path`` with the given
+    input and output names, each with a dynamic batch dimension 0 (see :func:`export_onnx`)."""
+    path = Path(path)
+    try:
+        with _quiet_export():
+            torch.onnx.export(
+                module.eval(), args, str(path), dynamo=False, opset_version=opset,
+                input_names=inputs, output_names=outputs, dynamic_axes={name: {0: "batch"} for name in inputs + outputs},
+            )
+    except RuntimeError as exc:
+        if "opset" not in str(exc).lower():
+            raise
+        # An opset this torch cannot write (e.g. "Unsupported onnx_opset_version: 25").
+        raise ConfigError(f"ONNX export of {path.name} failed: {str(exc).splitlines()[0][:300]}") from None
+    return path
 
 
 def supported_opsets() -> range:
@@ -252,14 +276,25 @@ def export_networks(depth_net, pose_net, out_dir, fmt: str, train_camera: Camera
         export_torchscript(depth_net, pose_net, out_dir)
     manifest = build_manifest(fmt, depth_net, pose_net, train_camera, opset, source)
     path = out_dir / MANIFEST
-    path.write_text(json.dumps(manifest, indent=2) + "\n")
+    write_manifest(path, manifest)
     return path
+
+
+def write_manifest(path, manifest: dict) -> dict:
+    """Write ``manifest`` to ``path`` as JSON (NaN, e.g. a t_rel of a drive under 100 m, as null);
+    returns it as read back."""
+    from undeepvo.evaluation.report import write_json
+
+    write_json(path, manifest)
+    return json.loads(Path(path).read_text())
 
 
 def export_checkpoint(checkpoint, out_dir, fmt: str, opset: int | None = None, verify: bool = True) -> dict:
     """Load an undeepvo checkpoint, :func:`export_networks` it and, with ``verify``, run the
     written files against PyTorch (:func:`compare_with_pytorch`), storing the differences in the
     manifest under ``"check"``. Returns the manifest as written to ``out_dir/export.json``.
+
+    The fast path is added on top by :func:`undeepvo.export_quantize.export_fast_checkpoint`.
     """
     from undeepvo.inference.engine import InferenceEngine
 
@@ -269,7 +304,7 @@ def export_checkpoint(checkpoint, out_dir, fmt: str, opset: int | None = None, v
     manifest = json.loads(path.read_text())
     if verify:
         manifest["check"] = compare_with_pytorch(load_exported(out_dir), engine.depth_net, engine.pose_net)
-        path.write_text(json.dumps(manifest, indent=2) + "\n")
+        manifest = write_manifest(path, manifest)
     return manifest
 
 
@@ -284,98 +319,6 @@ def _onnx_opset(path: Path) -> int | None:
 
 
 # -- loading and running exports ----------------------------------------------------------------
-
-
-def read_manifest(export_dir) -> dict:
-    """Read and check ``export_dir/export.json``."""
-    path = Path(export_dir) / MANIFEST
-    if not path.is_file():
-        raise CheckpointError(f"{path}: export manifest not found (not an `undeepvo export` folder?)")
-    try:
-        manifest = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise CheckpointError(f"{path}:{exc.lineno}: invalid JSON ({exc.msg})") from None
-    if manifest.get("format") != MANIFEST_FORMAT:
-        raise CheckpointError(f"{path}: not an undeepvo export manifest (no '{MANIFEST_FORMAT}' marker)")
-    return manifest
-
-
-class ExportedModels:
-    """Run exported networks on NumPy arrays, refusing wrong sizes with a clear error.
-
-    Shapes: :meth:`pose` ``((B, 3, H, W), (B, 3, H, W)) -> (B, 6)``; :meth:`depth`
-    ``(B, 3, H, W) -> (B, 1, H, W)`` metres; float32 in and out, ``(W, H) == size``.
-    """
-
-    backend = ""
-
-    def __init__(self, size, manifest: dict | None = None):
-        self.size = (int(size[0]), int(size[1]))
-        self.manifest = manifest or {}
-
-    def check_images(self, x, name: str) -> np.ndarray:
-        """``x`` as a contiguous float32 ``(B, 3, H, W)`` array; :class:`UndeepvoError` otherwise."""
-        x = np.ascontiguousarray(np.asarray(x, dtype=np.float32))
-        W, H = self.size
-        if x.ndim != 4 or x.shape[1] != 3 or x.shape[2:] != (H, W):
-            raise UndeepvoError(
-                f"exported {self.backend} model expects {name} of shape (B, 3, {H}, {W}) "
-                f"(W x H = {W}x{H}, the training size), got {tuple(x.shape)}"
-            )
-        return x
-
-    def pose(self, frame_k, frame_k1) -> np.ndarray:
-        a, b = self.check_images(frame_k, "frame_k"), self.check_images(frame_k1, "frame_k1")
-        if a.shape[0] != b.shape[0]:
-            raise UndeepvoError(f"pose needs as many frames k as k+1, got {a.shape[0]} and {b.shape[0]}")
-        return self._run_pose(a, b)
-
-    def depth(self, image) -> np.ndarray:
-        return self._run_depth(self.check_images(image, "image"))
-
-    def _run_pose(self, frame_k: np.ndarray, frame_k1: np.ndarray) -> np.ndarray:
-        raise NotImplementedError
-
-    def _run_depth(self, image: np.ndarray) -> np.ndarray:
-        raise NotImplementedError
-
-
-class OnnxModels(ExportedModels):
-    """Both ONNX networks under ONNX Runtime (CPU).
-
-    Args:
-        pose_path, depth_path: the ``.onnx`` files. size: ``(W, H)`` they were exported at.
-        threads: ORT intra-op threads (None: ORT's default, all cores).
-    """
-
-    backend = "onnx"
-
-    def __init__(self, pose_path, depth_path, size, threads: int | None = None, manifest: dict | None = None):
-        super().__init__(size, manifest)
-        ort = _import_onnxruntime()
-        options = ort.SessionOptions()
-        if threads:
-            options.intra_op_num_threads = int(threads)
-            options.inter_op_num_threads = 1
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        providers = ["CPUExecutionProvider"]
-        self.pose_session = ort.InferenceSession(str(pose_path), options, providers=providers)
-        self.depth_session = ort.InferenceSession(str(depth_path), options, providers=providers)
-
-    @classmethod
-    def from_dir(cls, export_dir, threads: int | None = None) -> "OnnxModels":
-        manifest = read_manifest(export_dir)
-        if manifest["backend"] != "onnx":
-            raise CheckpointError(f"{export_dir}: holds a {manifest['backend']} export, not onnx")
-        d = Path(export_dir)
-        size = (manifest["input"]["width"], manifest["input"]["height"])
-        return cls(d / manifest["files"]["pose"], d / manifest["files"]["depth"], size, threads, manifest)
-
-    def _run_pose(self, frame_k, frame_k1):
-        return self.pose_session.run(["pose"], {"frame_k": frame_k, "frame_k1": frame_k1})[0]
-
-    def _run_depth(self, image):
-        return self.depth_session.run(["depth"], {"image": image})[0]
 
 
 class TorchScriptModels(ExportedModels):
@@ -415,16 +358,6 @@ def load_exported(export_dir, threads: int | None = None) -> ExportedModels:
     if manifest.get("backend") == "torchscript":
         return TorchScriptModels.from_dir(export_dir)
     raise CheckpointError(f"{Path(export_dir) / MANIFEST}: unknown backend {manifest.get('backend')!r}")
-
-
-def _import_onnxruntime():
-    try:
-        import onnxruntime
-    except ImportError:
-        raise UndeepvoError(
-            "onnxruntime is not installed; it is an optional dependency: pip install 'undeepvo[export]'"
-        ) from None
-    return onnxruntime
 
 
 @torch.inference_mode()

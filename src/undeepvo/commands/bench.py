@@ -32,23 +32,34 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
-    from undeepvo.bench import format_bench_table, parse_size, run_bench
+    from undeepvo import __version__
+    from undeepvo.bench import format_bench_table, run_bench
+    from undeepvo.config import parse_size
     from undeepvo.evaluation.report import write_json
+    from undeepvo.utils.paths import check_output_file, written_json
+
+    # Before minutes of benchmarking: an unusable checkpoint or --json is one line, not a late error.
+    if args.checkpoint:
+        from undeepvo.models.checkpoint import load_checkpoint
+
+        load_checkpoint(args.checkpoint)
+    if args.json:
+        check_output_file(args.json, "--json", inputs={"--checkpoint": args.checkpoint}, ours=written_json, what="a JSON file")
 
     result = run_bench(
         preset=args.preset,
         checkpoint=args.checkpoint,
-        size=parse_size(args.size) if args.size else None,
+        size=parse_size(args.size, "--size") if args.size else None,
         threads=args.threads,
         quick=args.quick,
         batch=args.batch,
         compare=not args.no_compare,
         train=not args.no_train,
-        train_size=parse_size(args.train_size) if args.train_size else None,
+        train_size=parse_size(args.train_size, "--train-size") if args.train_size else None,
         log=lambda message: print(message, file=sys.stderr, flush=True),
     )
     print(format_bench_table(result))
     if args.json:
-        write_json(args.json, result)
+        write_json(args.json, {**result, "undeepvo_version": __version__})
         print(f"wrote {args.json}")
     return 0

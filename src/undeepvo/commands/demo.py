@@ -25,14 +25,29 @@ def add_parser(sub) -> None:
     p.add_argument("--long", action="store_true", help="a longer, better run: 4x the steps and more data")
     p.add_argument("--quick", action="store_true", help="a tiny smoke run (about a minute; numbers are meaningless)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="config override for training")
+    p.add_argument("--no-video", action="store_true",
+                   help="no video of the held-out sequence (default: one, when the [video] extra is installed)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
 
 
+# What the demo writes into --out; a folder holding anything else is not an earlier demo's.
+DEMO_ENTRIES = ("data", "run", "infer", "eval", "summary.json", "report.md", "report.html")
+
+
 def run(args) -> int:
     from undeepvo.demo import DemoOptions, run_demo
+    from undeepvo.utils.paths import check_output_folder, only_entries
 
-    opts = DemoOptions(out=args.out, seed=args.seed, overrides=list(args.overrides), progress=not args.no_progress)
+    check_output_folder(args.out, "--out", ours=only_entries(*DEMO_ENTRIES), what="an earlier `undeepvo demo` folder")
+
+    import importlib.util
+
+    video = not args.no_video and importlib.util.find_spec("imageio_ffmpeg") is not None
+    if not args.no_video and not video:
+        print('note: no video of the held-out sequence: pip install "undeepvo[video]" (make demo installs it)')
+    opts = DemoOptions(out=args.out, seed=args.seed, overrides=list(args.overrides), progress=not args.no_progress,
+                       video=video)
     if args.long:
         opts.steps, opts.train_frames = opts.steps * 4, opts.train_frames * 2
         opts.train_sequences = ("00", "01", "02", "03", "04", "05", "06", "07", "08")

@@ -1,7 +1,7 @@
 """``undeepvo infer``: monocular odometry and metric depth on a sequence, written to a folder.
 
 Input is a KITTI sequence folder (``sequences/NN``: ``image_<camera>/``, ``calib.txt``,
-``times.txt``), any folder of images, or a video file (needs ``pip install imageio[ffmpeg]``).
+``times.txt``), any folder of images, or a video file (needs ``pip install "undeepvo[video]"``).
 Intrinsics are required (depth and translation are rescaled for the camera's focal length):
 ``--intrinsics`` or ``--calib``, or the sequence's own ``calib.txt``.
 
@@ -9,10 +9,17 @@ Intrinsics are required (depth and translation are rescaled for the camera's foc
 (``T_w_cam0 = T_cam0_cam2 T_w_cam2 T_cam2_cam0``), like ``poses/NN.txt``, so
 ``undeepvo eval odom --gt poses/NN.txt --est OUT/poses.txt`` compares like with like; otherwise it
 holds the input camera's own poses. ``infer.json`` says which (``pose_frame``).
+
+``--checkpoint`` also takes an ``undeepvo export --fast`` folder: the int8 fast path (ONNX
+Runtime, CPU; see :mod:`undeepvo.inference.fast`).
+
+``--video OUT.mp4`` also writes each frame as image | colour-mapped depth | top view of the
+trajectory so far (H.264, at the input's frame rate; the ``[video]`` extra).
 """
 
 from __future__ import annotations
 
+from undeepvo.utils.precision import PRECISIONS
 
 def add_parser(subparsers) -> None:
     parser = subparsers.add_parser(
@@ -21,27 +28,34 @@ def add_parser(subparsers) -> None:
         description=(
             "Monocular odometry and metric depth with a trained checkpoint. Input: a KITTI sequence folder "
             "(sequences/NN: image_<camera>/, calib.txt, times.txt), a folder of images, or a video file "
-            "(needs: pip install imageio[ffmpeg]). Intrinsics are required, since depth and translation are "
+            "(needs: pip install \"undeepvo[video]\"). Intrinsics are required, since depth and translation are "
             "rescaled for the camera's focal length: --intrinsics, --calib, or the sequence's calib.txt. "
             "With a KITTI calib, poses.txt holds cam0's trajectory like poses/NN.txt (undeepvo eval odom "
             "--gt poses/NN.txt --est OUT/poses.txt); otherwise the input camera's. infer.json says which."
         ),
     )
-    parser.add_argument("source", metavar="SEQUENCE_OR_FOLDER", help="KITTI sequence folder (sequences/NN), folder of images, or video file")
-    parser.add_argument("--checkpoint", required=True, help="checkpoint written by undeepvo train (RUN/checkpoints/last.pt)")
-    parser.add_argument("--out", required=True, metavar="DIR", help="output folder: poses.txt, poses_tum.txt, depth/, depth_png/, trajectory.png, infer.json")
+    parser.add_argument("source", metavar="SEQUENCE_FOLDER_OR_VIDEO", help="KITTI sequence folder (sequences/NN), folder of images, or video file")
+    parser.add_argument("--checkpoint", required=True,
+                        help="checkpoint written by undeepvo train (RUN/checkpoints/last.pt), or a folder written by "
+                        "`undeepvo export --fast`: its int8 networks under ONNX Runtime, the fast CPU path")
+    parser.add_argument("--out", required=True, metavar="DIR",
+                        help="output folder: poses.txt, poses_tum.txt, depth/, depth_png/, trajectory.png, infer.json; "
+                        "new, empty, or an earlier infer output, which is replaced only once the new result is complete")
     intrinsics = parser.add_mutually_exclusive_group()
     intrinsics.add_argument("--intrinsics", metavar="FX,FY,CX,CY", help="pinhole intrinsics in pixels at the images' own size")
     intrinsics.add_argument("--calib", metavar="FILE", help="KITTI calib.txt (row P<camera>); default: the sequence's calib.txt")
     parser.add_argument("--camera", type=int, default=2, choices=(0, 1, 2, 3), help="KITTI camera: image_N folder and P_N row (default 2, left colour)")
     parser.add_argument("--batch", type=int, default=8, help="frames per network call (default 8)")
     parser.add_argument("--device", choices=("cpu", "cuda"), help="default: cuda when available")
-    parser.add_argument("--precision", choices=("fp32", "bf16"), default="fp32", help="network arithmetic (default fp32)")
+    parser.add_argument("--precision", choices=PRECISIONS, default="fp32", help="network arithmetic (default fp32; fp16 needs a CUDA GPU)")
     parser.add_argument("--no-depth", action="store_true", help="odometry only: write no depth maps")
     parser.add_argument("--depth-size", choices=("input", "network"), default="input",
                         help="size of the written depth maps: the input images' (default; what eval depth compares to GT) or the network's")
     parser.add_argument("--max-frames", type=int, help="use only the first N frames")
-    parser.add_argument("--fps", type=float, help="frame rate for TUM timestamps (default: times.txt, the video's rate, or 10 Hz)")
+    parser.add_argument("--video", metavar="FILE.mp4",
+                        help="also write a video: image | colour-mapped depth | top view of the trajectory so far, "
+                        "at the input's frame rate (H.264; needs the [video] extra)")
+    parser.add_argument("--fps", type=float, help="frame rate for TUM timestamps and --video (default: times.txt, the video's rate, or 10 Hz)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=run)
 
@@ -53,6 +67,7 @@ def run(args) -> int:
         args.source, args.checkpoint, args.out, args.intrinsics, calib=args.calib, camera_index=args.camera,
         batch=args.batch, device=args.device, precision=args.precision, depth=not args.no_depth,
         depth_size=args.depth_size, max_frames=args.max_frames, fps=args.fps, progress=not args.no_progress,
+        video=args.video,
     )
     rate = summary["frames_per_s"]
     print(
@@ -60,6 +75,10 @@ def run(args) -> int:
         f"{rate:.1f} frames/s on {summary['device']} (networks {summary['network_frames_per_s']:.1f} frames/s), "
         f"poses in {summary['pose_frame']} frame"
     )
+    if summary["video"]:
+        v = summary["video"]
+        print(f"video: {v['frames']} frames, {v['width']}x{v['height']} at {v['fps']:.3g} frames/s "
+              f"({v['duration_s']:.1f} s, {v['bytes'] / 1e6:.2f} MB)")
     for name, path in summary["paths"].items():
         print(f"  {name}: {path}")
     return 0

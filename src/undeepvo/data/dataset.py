@@ -22,10 +22,13 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import Dataset
 
+from undeepvo.config import DEFAULT_CONFIG, DEFAULT_SIZE
 from undeepvo.data.augment import photometric_augment, sample_photometric_params, turn_shift, turning_repeats
 from undeepvo.data.kitti import KittiSequence
 from undeepvo.errors import DataError
 from undeepvo.geometry.camera import Camera
+
+_DATA = DEFAULT_CONFIG["data"]  # the defaults below are the config's, not copies
 
 MAX_YAW_SEARCH_DEG = 8.0  # KITTI GT peaks at 4.8 deg/frame (seqs 00-10); the image estimate reads ~30 % high
 TURN_ANALYSIS_WIDTH = 208  # the turning criterion runs on images block-averaged to about this width
@@ -70,6 +73,17 @@ def _to_float_rgb(image: np.ndarray) -> torch.Tensor:
     return tensor.expand(3, -1, -1) if tensor.shape[0] == 1 else tensor
 
 
+def _pair_starts(seq: KittiSequence) -> np.ndarray:
+    """``(P,)`` int64 first frames ``k`` of the pairs ``(k, k+1)`` of ``seq``: its ``pair_starts``, or all."""
+    starts = getattr(seq, "pair_starts", None)
+    if starts is None:
+        return np.arange(len(seq) - 1)
+    starts = np.asarray(starts, dtype=np.int64)
+    if starts.ndim != 1 or starts.size == 0 or starts.min() < 0 or starts.max() > len(seq) - 2:
+        raise DataError(f"{seq.path}: pair_starts must be a non-empty (P,) array in [0, {len(seq) - 2}]")
+    return starts
+
+
 def _check_probability(name: str, value: float) -> float:
     if not 0.0 <= float(value) <= 1.0:
         raise ValueError(f"{name} must be in [0, 1], got {value}")
@@ -81,9 +95,15 @@ class StereoPairDataset(Dataset):
 
     Args:
         root: dataset root (holds ``sequences/`` and optionally ``poses/``).
-        sequences: sequence names, e.g. ``["00", "01"]``.
+        sequences: sequence names under ``root/sequences``, e.g. ``["00", "01"]``, or sequence objects
+            with :class:`KittiSequence`'s interface (any layout, e.g. a KITTI raw
+            :class:`~undeepvo.data.kitti_raw.RawDrive`). A sequence whose ``pair_starts`` attribute is a
+            ``(P,)`` int array of frames ``k`` gives only the pairs ``(k, k+1)`` (a split list's frames);
+            otherwise every consecutive pair.
         size: network input size ``(width, height)``.
-        augment: apply the paper's augmentation (training only).
+        augment: apply the paper's augmentation (training only; off here, on in the trainer from
+            ``data.augment``). The other defaults are those of the config (``data.*`` in
+            :data:`undeepvo.config.DEFAULT_CONFIG`), so a dataset built directly samples like training.
         photometric_prob: share of samples that get photometric jitter (with ``augment``).
         rotation_aug: repeat turning pairs so they make up about ``turn_fraction`` (with ``augment``).
         turn_fraction: wanted share of turning samples per epoch, in ``[0, 1)``.
@@ -116,25 +136,25 @@ class StereoPairDataset(Dataset):
         self,
         root,
         sequences: list[str],
-        size=(416, 128),
+        size=DEFAULT_SIZE,
         *,
         augment: bool = False,
-        photometric_prob: float = 0.2,
-        rotation_aug: bool = True,
-        turn_fraction: float = 0.4,
-        reverse_prob: float = 0.5,
-        flip_prob: float = 0.0,
+        photometric_prob: float = _DATA["photometric_prob"],
+        rotation_aug: bool = _DATA["rotation_aug"],
+        turn_fraction: float = _DATA["turn_fraction"],
+        reverse_prob: float = _DATA["reverse_prob"],
+        flip_prob: float = _DATA["flip_prob"],
         include_gt: bool = False,
-        cache: bool = True,
+        cache: bool = _DATA["cache"],
         seed: int = 0,
-        cameras=(2, 3),
+        cameras=tuple(_DATA["cameras"]),
         turn_threshold_deg: float = 1.0,
         max_turn_repeat: int = 10,
     ):
         self.root = Path(root)
         if isinstance(sequences, (str, bytes)):
             raise ValueError(f"sequences must be a list of sequence names, e.g. [{sequences!r}], not a string")
-        names = [str(s) for s in sequences]
+        names = [s if isinstance(s, KittiSequence) else str(s) for s in sequences]
         if not names:
             available = sorted(p.name for p in (self.root / "sequences").glob("*") if p.is_dir())
             raise DataError(
@@ -161,7 +181,9 @@ class StereoPairDataset(Dataset):
         self.include_gt = bool(include_gt)
         self.cache = bool(cache)
 
-        self.sequences: list[KittiSequence] = [KittiSequence(self.root, n, cameras=cameras) for n in names]
+        self.sequences: list[KittiSequence] = [
+            n if isinstance(n, KittiSequence) else KittiSequence(self.root, n, cameras=cameras) for n in names
+        ]
         for seq in self.sequences:
             if len(seq) < 2:
                 raise DataError(
@@ -174,8 +196,9 @@ class StereoPairDataset(Dataset):
         self._poses_left = [seq.poses_left() if include_gt else None for seq in self.sequences]
 
         # Every unique pair (sequence s, frame k) -> (k, k+1); samples index into these.
-        self.pair_sequence = np.concatenate([np.full(len(q) - 1, s) for s, q in enumerate(self.sequences)])
-        self.pair_frame = np.concatenate([np.arange(len(q) - 1) for q in self.sequences])
+        starts = [_pair_starts(q) for q in self.sequences]
+        self.pair_sequence = np.concatenate([np.full(len(k), s) for s, k in enumerate(starts)])
+        self.pair_frame = np.concatenate(starts)
 
         self._left: list[np.ndarray] | None = None
         self._right: list[np.ndarray] | None = None
@@ -345,12 +368,11 @@ class StereoPairDataset(Dataset):
     def _measure_turn_shifts(self) -> np.ndarray:
         """Signed shift (network px) between the left images of every unique pair; see :func:`turn_shift`."""
         shifts = np.zeros(len(self.pair_frame), dtype=np.float64)
-        pair = 0
-        for s, seq in enumerate(self.sequences):
+        last = (None, None, None)  # (sequence, frame, image): consecutive pairs share a frame
+        for pair, (s, k) in enumerate(zip(self.pair_sequence.tolist(), self.pair_frame.tolist())):
             max_shift = math.ceil(self.cameras[s].fx * math.tan(math.radians(MAX_YAW_SEARCH_DEG)))
-            previous = self._image(s, 0, "left")
-            for k in range(len(seq) - 1):
-                current = self._image(s, k + 1, "left")
-                shifts[pair] = turn_shift(previous, current, max_shift, TURN_ANALYSIS_WIDTH)
-                previous, pair = current, pair + 1
+            previous = last[2] if last[:2] == (s, k) else self._image(s, k, "left")
+            current = self._image(s, k + 1, "left")
+            shifts[pair] = turn_shift(previous, current, max_shift, TURN_ANALYSIS_WIDTH)
+            last = (s, k + 1, current)
         return shifts

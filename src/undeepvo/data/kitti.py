@@ -83,24 +83,43 @@ class KittiCalib:
         return float(np.linalg.norm(self.center(right) - self.center(left)))
 
 
+UNLABELLED_CALIB_ORDER = ("P0", "P1", "P2", "P3", "Tr")
+
+
 def read_calib(path) -> KittiCalib:
-    """Parse a KITTI odometry ``calib.txt`` (lines ``P0: 12 numbers`` ... and optionally ``Tr:``)."""
-    P, Tr = {}, None
+    """Parse a KITTI odometry ``calib.txt``: lines ``P0: 12 numbers`` ... and optionally ``Tr:``.
+
+    Files written without the labels (12 numbers a line, as some tools and dataset mirrors do)
+    are read as ``P0, P1, P2, P3, Tr`` in that order. A file must not mix the two forms, and a
+    key must not appear twice.
+    """
+    P, Tr, seen, unlabelled, labelled = {}, None, set(), 0, False
     for lineno, line in enumerate(_read_lines(path), 1):
         if not line.strip():
             continue
-        if ":" not in line:
-            raise DataError(f"{where(path, lineno)}: expected 'KEY: numbers', got {line[:40]!r}")
-        key, rest = line.split(":", 1)
-        key = key.strip()
-        if key in ("P0", "P1", "P2", "P3", "Tr"):
-            m = _parse_floats(rest, path, lineno, 12).reshape(3, 4)
-            if key == "Tr":
-                Tr = m
-            else:
-                if m[0, 0] <= 0 or m[1, 1] <= 0:
-                    raise DataError(f"{where(path, lineno)}: {key} has a non-positive focal length")
-                P[key] = m
+        if ":" in line:
+            key, rest = line.split(":", 1)
+            key = key.strip()
+            labelled = True
+        else:
+            if unlabelled >= len(UNLABELLED_CALIB_ORDER):
+                raise DataError(f"{where(path, lineno)}: more than {len(UNLABELLED_CALIB_ORDER)} unlabelled rows")
+            key, rest = UNLABELLED_CALIB_ORDER[unlabelled], line
+            unlabelled += 1
+        if labelled and unlabelled:
+            raise DataError(f"{where(path, lineno)}: mixes labelled ('P0: ...') and unlabelled rows")
+        if key not in UNLABELLED_CALIB_ORDER:
+            continue  # other keys (e.g. raw-calib extras) are not needed here
+        if key in seen:
+            raise DataError(f"{where(path, lineno)}: {key} appears twice")
+        seen.add(key)
+        m = _parse_floats(rest, path, lineno, 12).reshape(3, 4)
+        if key == "Tr":
+            Tr = m
+        else:
+            if m[0, 0] <= 0 or m[1, 1] <= 0:
+                raise DataError(f"{where(path, lineno)}: {key} has a non-positive focal length")
+            P[key] = m
     if not P:
         raise DataError(f"{path}: no projection matrix (P0..P3) found")
     return KittiCalib(P=P, Tr=Tr, path=str(path))

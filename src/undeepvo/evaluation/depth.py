@@ -196,6 +196,12 @@ def _size(array: np.ndarray) -> str:
 # ---------------------------------------------------------------------------------------------
 
 
+def evaluate_depth_predictions(gt_list, predictions, **options) -> dict:
+    """:func:`evaluate_depth_arrays` of predictions at any size (e.g. the network's), each brought
+    to its GT's size with :func:`resize_bilinear` first, as monodepth2 does."""
+    return evaluate_depth_arrays(gt_list, [resize_bilinear(p, *np.shape(g)) for p, g in zip(predictions, gt_list)], **options)
+
+
 def resize_bilinear(depth: np.ndarray, height: int, width: int) -> np.ndarray:
     """Bilinear resize of ``(h, w)`` to ``(height, width)`` with half-pixel centres.
 

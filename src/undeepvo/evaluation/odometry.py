@@ -38,6 +38,8 @@ import numpy as np
 
 from undeepvo.data.kitti import read_poses
 from undeepvo.errors import DataError, where
+from undeepvo.evaluation.motion import relative_motion
+from undeepvo.evaluation.turns import turn_table
 
 SEGMENT_LENGTHS_M = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
 STEP_FRAMES = 10  # devkit: a start frame every 10 frames (one second at 10 Hz)
@@ -394,6 +396,108 @@ def rpe(gt: np.ndarray, est: np.ndarray, delta: int = 1) -> dict:
 
 
 # ---------------------------------------------------------------------------------------------
+# Translation scale by speed
+# ---------------------------------------------------------------------------------------------
+
+# Edges (m per frame) of the GT step bins: stopped, slow, medium, fast.
+SPEED_BIN_EDGES_M = (0.1, 0.6, 1.1)
+SPEED_BIN_NAMES = ("stopped", "< 0.6 m", "0.6-1.1 m", "> 1.1 m")
+
+
+def frame_steps(gt: np.ndarray, est: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Frame-to-frame translation lengths ``(N - 1,)`` of GT and estimate, metres."""
+    gt, est = _check_pair(gt, est)
+    step = lambda T: np.linalg.norm((np.linalg.inv(T[:-1]) @ T[1:])[:, :3, 3], axis=1)  # noqa: E731
+    return step(gt), step(est)
+
+
+def speed_bin_ratios(gt: np.ndarray, est: np.ndarray, edges=SPEED_BIN_EDGES_M) -> list[dict]:
+    """Frame-to-frame translation of the estimate against GT, per GT speed bin.
+
+    A network that learned the mean speed instead of the speed shows up here: the median ratio
+    is right overall, but too high for slow frames and too low for fast ones.
+
+    Args:
+        gt, est: ``(N, 4, 4)`` trajectories.
+        edges: increasing GT step lengths (m) between bins; the first bin is "stopped".
+
+    Returns:
+        See :func:`speed_bins_from_steps`.
+    """
+    return speed_bins_from_steps(*frame_steps(gt, est), edges)
+
+
+def speed_bins_from_steps(step_gt: np.ndarray, step_est: np.ndarray, edges=SPEED_BIN_EDGES_M) -> list[dict]:
+    """Per-bin statistics of frame steps ``(M,)`` (GT and estimate, metres).
+
+    Returns:
+        One dict per bin: ``{"bin", "lo_m", "hi_m", "pairs", "gt_mean_m", "est_mean_m", "ratio",
+        "median_ratio"}``. ``ratio`` is ``sum |t_est| / sum |t_gt|`` over the bin's pairs and
+        ``median_ratio`` the median of the per-pair ratios. Both are NaN for the stopped bin
+        (a ratio to a step of ~0 says nothing; judge it by ``est_mean_m``) and for empty bins.
+    """
+    bounds = (0.0, *edges, np.inf)
+    default = tuple(edges) == SPEED_BIN_EDGES_M
+    rows, nan = [], float("nan")
+    for i, (lo, hi) in enumerate(zip(bounds, bounds[1:])):
+        sel = (step_gt >= lo) & (step_gt < hi)
+        n = int(sel.sum())
+        scored = n > 0 and i > 0
+        rows.append({
+            "bin": SPEED_BIN_NAMES[i] if default else f"{lo:g}-{hi:g} m", "lo_m": float(lo), "hi_m": float(hi),
+            "pairs": n,
+            "gt_mean_m": float(step_gt[sel].mean()) if n else nan,
+            "est_mean_m": float(step_est[sel].mean()) if n else nan,
+            "ratio": float(step_est[sel].sum() / step_gt[sel].sum()) if scored else nan,
+            "median_ratio": float(np.median(step_est[sel] / step_gt[sel])) if scored else nan,
+        })
+    return rows
+
+
+def motion_fit(gt_yaw_deg: np.ndarray, est_yaw_deg: np.ndarray, gt_step_m: np.ndarray, est_step_m: np.ndarray) -> dict:
+    """Straight-line fits of the estimate's frame-to-frame motion against GT's, over ``(M,)`` pairs.
+
+    ``est_yaw = yaw_gain * gt_yaw + yaw_bias`` and ``est_step = step_gain * gt_step + step_offset``.
+    They show what the per-turn table and t_rel hide: a gain below 1 is a network that shrinks
+    every motion towards the mean (turns too small, slow frames too fast), and a yaw bias a
+    heading that drifts between turns (``yaw_bias_deg_per_100m``: the bias summed over 100 m of
+    GT path). Yaw is positive to the right, as in the per-turn table (:mod:`undeepvo.evaluation.turns`).
+
+    Returns:
+        ``{"pairs", "yaw_gain", "yaw_bias_deg", "yaw_bias_deg_per_100m", "step_gain", "step_offset_m"}``
+        (NaN where GT has no spread to fit against).
+    """
+    g, e = np.asarray(gt_yaw_deg, np.float64), np.asarray(est_yaw_deg, np.float64)
+    gs, es = np.asarray(gt_step_m, np.float64), np.asarray(est_step_m, np.float64)
+
+    def line(x, y):
+        if len(x) < 2 or np.ptp(x) == 0:
+            return float("nan"), float("nan")
+        slope, offset = np.polyfit(x, y, 1)
+        return float(slope), float(offset)
+
+    yaw_gain, yaw_bias = line(g, e)
+    step_gain, step_offset = line(gs, es)
+    path = float(gs.sum())
+    return {
+        "pairs": int(len(g)), "yaw_gain": yaw_gain, "yaw_bias_deg": yaw_bias,
+        "yaw_bias_deg_per_100m": yaw_bias * len(g) / path * 100.0 if path > 0 else float("nan"),
+        "step_gain": step_gain, "step_offset_m": step_offset,
+    }
+
+
+def motion_fit_of(trajectories: list[tuple[np.ndarray, np.ndarray]]) -> dict:
+    """:func:`motion_fit` over the frame pairs of ``[(gt, est), ...]`` ``(N, 4, 4)`` trajectories."""
+    parts = []
+    for gt, est in trajectories:
+        gt, est = _check_pair(gt, est)
+        m_gt, m_est = relative_motion(gt), relative_motion(est)
+        # relative_motion's yaw is positive to the left; the turn table's (and KITTI's ry) to the right
+        parts.append((-m_gt["yaw_deg"], -m_est["yaw_deg"], m_gt["step_m"], m_est["step_m"]))
+    return motion_fit(*(np.concatenate([p[i] for p in parts]) for i in range(4)))
+
+
+# ---------------------------------------------------------------------------------------------
 # 5-frame snippet ATE (SfMLearner / monodepth2)
 # ---------------------------------------------------------------------------------------------
 
@@ -474,6 +578,9 @@ def evaluate_sequence(
         "ate": {a: ate(gt, est, a) for a in ALIGNMENTS},
         "rpe": rpe(gt, est),
         "snippet_ate": snippet_ate(gt, est),
+        "speed_bins": speed_bin_ratios(gt, est),
+        "motion_fit": motion_fit_of([(gt, est)]),
+        "turns": turn_table(gt, est),
     }
     return result, segments
 
@@ -518,6 +625,12 @@ def _pooled_rpe(gt: dict, est: dict, names: list[str]) -> dict:
     }
 
 
+def _pooled_speed_bins(gt: dict, est: dict, names: list[str]) -> list[dict]:
+    """:func:`speed_bin_ratios` over the frame pairs of all sequences."""
+    steps = [frame_steps(gt[n], est[n]) for n in names]
+    return speed_bins_from_steps(np.concatenate([g for g, _ in steps]), np.concatenate([e for _, e in steps]))
+
+
 def evaluate_odometry(gt: dict, est: dict, precision: str = DEFAULT_PRECISION) -> dict:
     """Score estimated trajectories against ground truth, per sequence and pooled.
 
@@ -532,7 +645,7 @@ def evaluate_odometry(gt: dict, est: dict, precision: str = DEFAULT_PRECISION) -
             {"precision", "segment_lengths_m", "step_frames",
              "sequences": {name: {"frames", "path_length_m", "t_rel", "r_rel", "segments",
                                   "per_length": [...], "ate": {"none", "se3", "sim3"},
-                                  "rpe", "snippet_ate"}},
+                                  "rpe", "snippet_ate", "speed_bins": [...], "motion_fit", "turns": [...]}},
              "pooled": {same keys; rates pooled over all segments of all sequences},
              "sequence_mean": {"t_rel", "r_rel", "ate_rmse": {align: m}} (plain mean of sequences)}
 
@@ -561,6 +674,8 @@ def evaluate_odometry(gt: dict, est: dict, precision: str = DEFAULT_PRECISION) -
         "per_length": per_length_errors(pooled_segments),
         "ate": {a: _pooled_ate(gt, est, names, a) for a in ALIGNMENTS},
         "rpe": _pooled_rpe(gt, est, names),
+        "speed_bins": _pooled_speed_bins(gt, est, names),
+        "motion_fit": motion_fit_of([(gt[n], est[n]) for n in names]),
         "snippet_ate": _snippet_summary(
             np.concatenate([p[0] for p in snippet_parts]), np.concatenate([p[1] for p in snippet_parts]),
             SNIPPET_LENGTH,

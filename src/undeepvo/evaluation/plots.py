@@ -7,23 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from undeepvo.evaluation.odometry import align_positions
-
-
-def _new_figure(width: float, height: float):
-    # Figure + FigureCanvasAgg directly: never touches pyplot's global backend or figure list
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    figure = Figure(figsize=(width, height), dpi=100)
-    FigureCanvasAgg(figure)
-    return figure
-
-
-def _save(figure, path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path)
-    return path
+from undeepvo.inference.plots import new_figure, plot_top_view, save_figure
 
 
 def plot_trajectory_top_view(gt: np.ndarray, est: np.ndarray, path, title: str = "", align: str = "none") -> Path:
@@ -37,25 +21,11 @@ def plot_trajectory_top_view(gt: np.ndarray, est: np.ndarray, path, title: str =
     Returns:
         ``path``.
     """
-    gt = np.asarray(gt, dtype=np.float64)
-    est = np.asarray(est, dtype=np.float64)
-    figure = _new_figure(7, 7)
-    ax = figure.add_subplot(1, 1, 1)
-    ax.plot(gt[:, 0, 3], gt[:, 2, 3], color="#d62728", lw=1.5, label="Ground truth")
-    ax.plot(est[:, 0, 3], est[:, 2, 3], color="#1f77b4", lw=1.2, label="Estimate (as given)")
+    aligned = None
     if align != "none":
-        aligned, scale = align_positions(gt, est, align)
-        label = f"Estimate, {align} aligned" + (f" (scale {scale:.3f})" if align == "sim3" else "")
-        ax.plot(aligned[:, 0], aligned[:, 2], color="#2ca02c", lw=1.0, ls="--", label=label)
-    ax.plot(gt[0, 0, 3], gt[0, 2, 3], "ks", ms=6, mfc="none", label="Start")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("z [m]")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.grid(True, alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
-    ax.set_title(title or "Trajectory (top view)")
-    figure.tight_layout()
-    return _save(figure, path)
+        positions, scale = align_positions(gt, est, align)
+        aligned = (positions, f"estimate, {align} aligned" + (f" (scale {scale:.3f})" if align == "sim3" else ""))
+    return plot_top_view(est, path, title, reference=gt, reference_label="ground truth", aligned=aligned)
 
 
 def plot_errors_per_length(per_length: list[dict], path, title: str = "") -> Path:
@@ -70,7 +40,7 @@ def plot_errors_per_length(per_length: list[dict], path, title: str = "") -> Pat
     """
     rows = [r for r in per_length if r["segments"] >= 3]
     lengths = [r["length_m"] for r in rows]
-    figure = _new_figure(10, 3.5)
+    figure = new_figure(10, 3.5)
     for k, (key, label) in enumerate((("t_rel", "Translation error [%]"), ("r_rel", "Rotation error [deg/100 m]"))):
         ax = figure.add_subplot(1, 2, k + 1)
         ax.plot(lengths, [r[key] for r in rows], "s-", color="#1f77b4", mfc="none")
@@ -82,7 +52,7 @@ def plot_errors_per_length(per_length: list[dict], path, title: str = "") -> Pat
             ax.text(0.5, 0.5, "no length with >= 3 segments", ha="center", va="center", transform=ax.transAxes)
     figure.suptitle(title or "Relative error per segment length")
     figure.tight_layout()
-    return _save(figure, path)
+    return save_figure(figure, path)
 
 
 def save_odometry_plots(gt: dict, est: dict, result: dict, out_dir, align: str = "se3") -> list[Path]:

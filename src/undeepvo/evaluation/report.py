@@ -85,6 +85,30 @@ def format_odometry_extras(result: dict) -> str:
     ])
 
 
+def format_speed_bins(rows: list[dict], title: str = "pooled") -> str:
+    """The rows of :func:`undeepvo.evaluation.odometry.speed_bin_ratios` as a text table."""
+    lines = [
+        f"translation by speed ({title}; ratio = sum |t_est| / sum |t_gt|, 1.0 = right scale):",
+        f"{'GT step':>12}{'pairs':>7}{'GT mean (m)':>13}{'est mean (m)':>14}{'ratio':>8}{'median':>8}",
+    ]
+    for r in rows:
+        lines.append(
+            f"{r['bin']:>12}{r['pairs']:>7}{_num(r['gt_mean_m'], 3, 13)}{_num(r['est_mean_m'], 3, 14)}"
+            f"{_num(r['ratio'], 3, 8)}{_num(r['median_ratio'], 3, 8)}"
+        )
+    return "\n".join(lines)
+
+
+def format_motion_fit(fit: dict, title: str = "pooled") -> str:
+    """:func:`undeepvo.evaluation.odometry.motion_fit` as two lines (1.0 gains and 0 biases are right)."""
+    return (
+        f"frame-to-frame motion against GT ({title}, {fit['pairs']} pairs): yaw = {_num(fit['yaw_gain'], 3, 0).strip()} x GT "
+        f"{fit['yaw_bias_deg']:+.4f} deg (heading drift {fit['yaw_bias_deg_per_100m']:+.2f} deg/100 m, + = right)\n"
+        f"  step = {_num(fit['step_gain'], 3, 0).strip()} x GT {fit['step_offset_m']:+.3f} m "
+        "(a gain below 1 with an offset above 0: motion shrunk towards the mean)"
+    )
+
+
 def format_depth_table(result: dict) -> str:
     """Depth metrics in the usual monodepth order, with the evaluation settings."""
     names = ["abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"]

@@ -30,6 +30,17 @@ class Camera:
         if self.width <= 0 or self.height <= 0:
             raise ValueError(f"image size must be positive, got {self.width}x{self.height}")
 
+    def to_dict(self) -> dict:
+        """``{"fx", "fy", "cx", "cy", "width", "height"}``: plain floats and ints (JSON, checkpoints)."""
+        return {"fx": float(self.fx), "fy": float(self.fy), "cx": float(self.cx), "cy": float(self.cy),
+                "width": int(self.width), "height": int(self.height)}
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "Camera":
+        """Inverse of :meth:`to_dict`."""
+        return cls(float(values["fx"]), float(values["fy"]), float(values["cx"]), float(values["cy"]),
+                   int(values["width"]), int(values["height"]))
+
     @classmethod
     def from_K(cls, K, width: int, height: int) -> "Camera":
         K = np.asarray(K, dtype=np.float64)

@@ -8,6 +8,7 @@ car camera ``ry`` is yaw (heading), ``rx`` is pitch and ``rz`` is roll. A pose v
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 
@@ -106,3 +107,35 @@ def invert_se3(T: torch.Tensor) -> torch.Tensor:
     Rt = R.transpose(-1, -2)
     top = torch.cat([Rt, -Rt @ t], -1)
     return torch.cat([top, T[..., 3:, :]], -2)
+
+
+def rotation_to_quaternion(R) -> np.ndarray:
+    """Unit quaternions ``(N, 4)`` as ``(qx, qy, qz, qw)`` (TUM order) with ``qw >= 0``, float64.
+
+    Args:
+        R: ``(N, 3, 3)`` rotation matrices (numpy or torch).
+
+    kornia's conversion (Shepperd-style: the largest diagonal combination under the square root,
+    so accurate at every angle, half turns included); the sign is fixed because ``q`` and ``-q``
+    are the same rotation and TUM files conventionally carry ``qw >= 0``.
+    """
+    from kornia.geometry.conversions import rotation_matrix_to_quaternion
+
+    R = torch.as_tensor(np.asarray(R, dtype=np.float64))
+    if R.ndim != 3 or R.shape[1:] != (3, 3):
+        raise ValueError(f"R must be (N, 3, 3), got {tuple(R.shape)}")
+    q = rotation_matrix_to_quaternion(R, eps=1e-300).numpy()[:, [1, 2, 3, 0]]  # kornia: (w, x, y, z)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q[q[:, 3] < 0] *= -1.0
+    return q
+
+
+def quaternion_to_rotation(q) -> np.ndarray:
+    """Rotations ``(N, 3, 3)`` float64 from quaternions ``(N, 4)`` ``(qx, qy, qz, qw)`` (normalised first)."""
+    from kornia.geometry.conversions import quaternion_to_rotation_matrix
+
+    q = np.asarray(q, dtype=np.float64)
+    if q.ndim != 2 or q.shape[1] != 4:
+        raise ValueError(f"q must be (N, 4), got {q.shape}")
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    return quaternion_to_rotation_matrix(torch.from_numpy(q[:, [3, 0, 1, 2]])).numpy()

@@ -46,11 +46,18 @@ def pixel_grid(height: int, width: int, dtype=torch.float32, device=None) -> tor
     Cached per size, dtype and device: the loss asks for the same few grids at every step. The
     returned tensor is shared, so callers must not modify it in place.
     """
-    return _pixel_grid(int(height), int(width), dtype, torch.device(device) if device is not None else torch.device("cpu"))
+    device = torch.device(device) if device is not None else torch.device("cpu")
+    if torch.compiler.is_compiling():
+        return _make_pixel_grid(int(height), int(width), dtype, device)  # a constant of the compiled graph
+    return _pixel_grid(int(height), int(width), dtype, device)
 
 
 @functools.lru_cache(maxsize=32)
 def _pixel_grid(height: int, width: int, dtype, device) -> torch.Tensor:
+    return _make_pixel_grid(height, width, dtype, device)
+
+
+def _make_pixel_grid(height: int, width: int, dtype, device) -> torch.Tensor:
     v, u = torch.meshgrid(
         torch.arange(height, dtype=dtype, device=device),
         torch.arange(width, dtype=dtype, device=device),

@@ -9,17 +9,15 @@ is why inference always needs intrinsics.
 
 from __future__ import annotations
 
-import contextlib
-
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from undeepvo.errors import CheckpointError, UndeepvoError
+from undeepvo.errors import UndeepvoError
 from undeepvo.geometry.camera import Camera
 from undeepvo.geometry.pose import pose_vec_to_matrix
-from undeepvo.models.factory import build_models
-from undeepvo.training.checkpoint import load_checkpoint, load_state_checked
+from undeepvo.models.checkpoint import networks_from_checkpoint
+from undeepvo.utils.precision import autocast_context, check_precision
 
 
 def images_to_tensor(images, size) -> torch.Tensor:
@@ -37,19 +35,74 @@ def images_to_tensor(images, size) -> torch.Tensor:
     return x
 
 
-class InferenceEngine:
-    """Depth and relative pose from images at the network resolution.
+class Engine:
+    """What inference needs of a pair of networks: depth and relative pose of frames at the network
+    size ``size = (w, h)``, metric for the training camera ``train_camera``.
+
+    Subclasses: :class:`InferenceEngine` (PyTorch, from a checkpoint) and
+    :class:`undeepvo.inference.fast.FastEngine` (the int8 fast path of an export folder).
+    ``workers``: how many frames :meth:`map_ordered` computes at once.
+    """
+
+    size: tuple[int, int]
+    train_camera: Camera
+    device: torch.device
+    precision: str
+    workers: int = 1
+    checkpoint_step: int | None = None
+
+    def focal_scale(self, camera: Camera) -> float:
+        """Factor from network-space metres to real metres for ``camera`` (see module docstring)."""
+        net_camera = camera.resized(*self.size)
+        return net_camera.fx / self.train_camera.fx
+
+    def depth(self, frames: torch.Tensor, camera: Camera | None = None) -> torch.Tensor:
+        """Metric depth ``(N, 1, h, w)`` float32 for frames ``(N, 3, h, w)`` in [0, 1]."""
+        raise NotImplementedError
+
+    def pose_vectors(self, frames_k: torch.Tensor, frames_k1: torch.Tensor, camera: Camera | None = None) -> torch.Tensor:
+        """Pose vectors ``(N, 6)`` of ``T_k_k1`` for frame pairs ``(N, 3, h, w)`` each."""
+        raise NotImplementedError
+
+    def relative_poses(self, frames_k: torch.Tensor, frames_k1: torch.Tensor, camera: Camera | None = None) -> np.ndarray:
+        """``T_k_k1`` as ``(N, 4, 4)`` float64."""
+        return pose_vec_to_matrix(self.pose_vectors(frames_k, frames_k1, camera).double().cpu()).numpy()
+
+    def sequence_depths(self, frames: torch.Tensor, camera: Camera | None = None, batch: int = 8) -> np.ndarray:
+        """Depth ``(N, h, w)`` float32 of frames ``(N, 3, h, w)``, ``batch`` frames per call."""
+        return np.concatenate([self.depth(frames[s : s + batch], camera).cpu().numpy()[:, 0] for s in range(0, len(frames), batch)])
+
+    def sequence_pose_vectors(self, frames: torch.Tensor, camera: Camera | None = None, batch: int = 8) -> np.ndarray:
+        """Pose vectors ``(N - 1, 6)`` of every consecutive pair of frames ``(N, 3, h, w)``."""
+        n = len(frames)
+        return np.concatenate([
+            self.pose_vectors(frames[s : min(s + batch, n - 1)], frames[s + 1 : min(s + batch, n - 1) + 1], camera).cpu().numpy()
+            for s in range(0, n - 1, batch)
+        ])
+
+    def sequence_relative_poses(self, frames: torch.Tensor, camera: Camera | None = None, batch: int = 8) -> np.ndarray:
+        """``T_k_k1`` ``(N - 1, 4, 4)`` float64 of every consecutive pair of frames ``(N, 3, h, w)``."""
+        vectors = torch.from_numpy(self.sequence_pose_vectors(frames, camera, batch)).double()
+        return pose_vec_to_matrix(vectors).numpy()
+
+    def map_ordered(self, fn, items):
+        """Yield ``fn(item)`` for each of ``items`` in order; here one at a time (the fast path
+        overlaps up to ``workers`` of them)."""
+        return map(fn, items)
+
+
+class InferenceEngine(Engine):
+    """Depth and relative pose from images at the network resolution, with the PyTorch networks.
 
     Args:
         depth_net, pose_net: the trained networks (put in eval mode).
         train_camera: intrinsics the networks were trained with, at the network resolution.
-        device: where to run. precision: "fp32" or "bf16" (autocast). channels_last: memory format.
+        device: where to run. precision: "fp32", "bf16" or "fp16" (autocast; fp16 needs a CUDA device). channels_last: memory format.
     """
 
     def __init__(self, depth_net, pose_net, train_camera: Camera, device="cpu", precision: str = "fp32", channels_last: bool = False):
-        if precision not in ("fp32", "bf16", "fp16"):
-            raise UndeepvoError(f"precision must be fp32, bf16 or fp16, got {precision!r}")
         self.device = torch.device(device)
+        check_precision(precision, self.device.type)
         self.precision = precision
         self.channels_last = channels_last
         fmt = torch.channels_last if channels_last else torch.contiguous_format
@@ -60,33 +113,14 @@ class InferenceEngine:
 
     @classmethod
     def from_checkpoint(cls, path, device="cpu", precision: str = "fp32", channels_last: bool = False) -> "InferenceEngine":
-        payload = load_checkpoint(path, map_location="cpu")
-        config = payload["config"]
-        try:
-            depth_net, pose_net = build_models(config)
-        except (KeyError, TypeError, ValueError) as exc:
-            raise CheckpointError(f"{path}: its config cannot build the networks ({exc})") from None
-        load_state_checked(depth_net, payload["models"].get("depth", {}), path, "depth network")
-        load_state_checked(pose_net, payload["models"].get("pose", {}), path, "pose network")
-        cam = payload.get("train_camera")
-        if not cam:
-            raise CheckpointError(f"{path}: checkpoint has no 'train_camera' (intrinsics at training time)")
-        train_camera = Camera(cam["fx"], cam["fy"], cam["cx"], cam["cy"], int(cam["width"]), int(cam["height"]))
+        depth_net, pose_net, config, train_camera, payload = networks_from_checkpoint(path)
         engine = cls(depth_net, pose_net, train_camera, device, precision, channels_last)
         engine.config = config
         engine.checkpoint_step = int(payload.get("step", 0))
         return engine
 
-    def focal_scale(self, camera: Camera) -> float:
-        """Factor from network-space metres to real metres for ``camera`` (see module docstring)."""
-        net_camera = camera.resized(*self.size)
-        return net_camera.fx / self.train_camera.fx
-
     def _context(self):
-        if self.precision == "fp32":
-            return contextlib.nullcontext()
-        dtype = torch.bfloat16 if self.precision == "bf16" else torch.float16
-        return torch.autocast(device_type=self.device.type, dtype=dtype)
+        return autocast_context(self.precision, self.device.type)
 
     def _to_device(self, x: torch.Tensor) -> torch.Tensor:
         x = x.to(self.device, non_blocking=True)
@@ -107,10 +141,6 @@ class InferenceEngine:
         if camera is not None:
             p = torch.cat([p[:, :3] * self.focal_scale(camera), p[:, 3:]], 1)
         return p
-
-    def relative_poses(self, frames_k: torch.Tensor, frames_k1: torch.Tensor, camera: Camera | None = None) -> np.ndarray:
-        """``T_k_k1`` as ``(N, 4, 4)`` float64."""
-        return pose_vec_to_matrix(self.pose_vectors(frames_k, frames_k1, camera).double().cpu()).numpy()
 
 
 def chain_poses(relative: np.ndarray) -> np.ndarray:

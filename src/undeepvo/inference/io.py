@@ -5,7 +5,8 @@ Sources (:func:`open_source`):
 * a KITTI odometry sequence folder (``sequences/NN``): images from ``image_<camera>/``,
   intrinsics and extrinsics from ``calib.txt``, timestamps from ``times.txt``;
 * any folder of images (``.png``/``.jpg``, sorted by name; a ``times.txt`` beside them is used);
-* a video file, read with ``imageio`` (optional: ``pip install imageio[ffmpeg]``).
+* a video file (H.264 MP4 and whatever else ffmpeg decodes), read with ``imageio`` and the
+  ffmpeg binary of ``imageio-ffmpeg`` (the optional ``[video]`` extra: ``pip install "undeepvo[video]"``).
 
 Trajectory files: KITTI (12 numbers a line, via :func:`undeepvo.data.kitti.write_poses`) and
 TUM (``t tx ty tz qx qy qz qw``, the format of the TUM RGB-D benchmark and of ``evo``).
@@ -29,10 +30,15 @@ from undeepvo.data.kitti import (
 )
 from undeepvo.errors import ConfigError, DataError, where
 from undeepvo.geometry.camera import Camera
+from undeepvo.geometry.pose import quaternion_to_rotation, rotation_to_quaternion
 
 KITTI_CAMERAS = (0, 1, 2, 3)
 DEFAULT_FPS = 10.0  # KITTI's frame rate; used for TUM timestamps when nothing better is known
-IMAGEIO_HINT = "pip install imageio[ffmpeg]"
+VIDEO_HINT = 'pip install "undeepvo[video]" (imageio and imageio-ffmpeg, which ships its own ffmpeg)'
+# Containers ffmpeg decodes that cameras, phones and dashcams write. Any other file is refused
+# up front (a .txt or a checkpoint given by mistake would otherwise fail inside the decoder).
+VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".avi", ".mkv", ".webm", ".mpg", ".mpeg", ".ts", ".mts", ".m2ts",
+                  ".3gp", ".flv", ".wmv", ".ogv", ".gif", ".h264", ".264", ".hevc", ".h265")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -119,7 +125,10 @@ class VideoSource(ImageSource):
             meta = iio.immeta(path)
             first = next(iter(iio.imiter(path)), None)
         except Exception as exc:  # imageio raises plugin-specific errors for unreadable files
-            raise DataError(f"{path}: cannot read video frames ({type(exc).__name__}: {str(exc)[:200]})") from None
+            raise DataError(
+                f"{path}: cannot read video frames ({type(exc).__name__}: {str(exc)[:200]}); "
+                f"is ffmpeg there? {VIDEO_HINT}"
+            ) from None
         if first is None:
             raise DataError(f"{path}: the video has no frames")
         first = as_rgb(first, f"{path} frame 0")
@@ -151,7 +160,7 @@ def _import_imageio(path):
         import imageio.v3 as iio
     except ImportError:
         raise DataError(
-            f"{path}: reading video needs the optional package imageio ({IMAGEIO_HINT}); "
+            f"{path}: reading video needs the optional packages imageio and imageio-ffmpeg: {VIDEO_HINT}; "
             "or extract the frames to a folder of PNGs and pass the folder"
         ) from None
     return iio
@@ -184,6 +193,11 @@ def open_source(path, camera_index: int = 2) -> ImageSource:
     if path.is_file():
         if path.suffix.lower() in IMAGE_SUFFIXES:
             raise DataError(f"{path}: a single image; odometry needs at least two frames (pass their folder)")
+        if path.suffix.lower() not in VIDEO_SUFFIXES:
+            raise DataError(
+                f"{path}: not a video or an image folder (videos: {', '.join(VIDEO_SUFFIXES[:6])}, ...; "
+                "or give a folder of images or a KITTI sequence folder)"
+            )
         return VideoSource(path)
     kitti_dirs = sorted(p.name for p in path.glob("image_[0-3]") if p.is_dir())
     if kitti_dirs:
@@ -334,55 +348,6 @@ def frame_times(source: ImageSource, count: int, fps: float | None = None) -> tu
     rate = source.fps or DEFAULT_FPS
     origin = "the video's frame rate" if source.fps else "default"
     return np.arange(count) / rate, f"frame index / {rate:g} Hz ({origin})"
-
-
-def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
-    """Unit quaternions ``(N, 4)`` as ``(qx, qy, qz, qw)`` with ``qw >= 0`` from rotations ``(N, 3, 3)``.
-
-    Shepperd's method: take the square root of the largest of the four diagonal combinations,
-    so no division is by a small number, whatever the angle.
-    """
-    R = np.asarray(R, dtype=np.float64)
-    if R.ndim != 3 or R.shape[1:] != (3, 3):
-        raise ValueError(f"R must be (N, 3, 3), got {R.shape}")
-    m00, m11, m22 = R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]
-    candidates = np.stack([m00 + m11 + m22, m00 - m11 - m22, -m00 + m11 - m22, -m00 - m11 + m22], 1)
-    best = candidates.argmax(1)
-    q = np.empty((len(R), 4))  # (w, x, y, z) while computing
-    for case in range(4):
-        sel = best == case
-        if not sel.any():
-            continue
-        r = R[sel]
-        s = 2.0 * np.sqrt(np.maximum(1.0 + candidates[sel, case], 1e-300))  # = 4 * |largest component|
-        d21, d02, d10 = r[:, 2, 1] - r[:, 1, 2], r[:, 0, 2] - r[:, 2, 0], r[:, 1, 0] - r[:, 0, 1]
-        a01, a02, a12 = r[:, 0, 1] + r[:, 1, 0], r[:, 0, 2] + r[:, 2, 0], r[:, 1, 2] + r[:, 2, 1]
-        if case == 0:
-            q[sel] = np.stack([s / 4, d21 / s, d02 / s, d10 / s], 1)
-        elif case == 1:
-            q[sel] = np.stack([d21 / s, s / 4, a01 / s, a02 / s], 1)
-        elif case == 2:
-            q[sel] = np.stack([d02 / s, a01 / s, s / 4, a12 / s], 1)
-        else:
-            q[sel] = np.stack([d10 / s, a02 / s, a12 / s, s / 4], 1)
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    q[q[:, 0] < 0] *= -1.0  # q and -q are the same rotation; pick one
-    return q[:, [1, 2, 3, 0]]
-
-
-def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
-    """Rotations ``(N, 3, 3)`` from quaternions ``(N, 4)`` ``(qx, qy, qz, qw)`` (normalised first)."""
-    q = np.asarray(q, dtype=np.float64)
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    x, y, z, w = q.T
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], 1),
-            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], 1),
-            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], 1),
-        ],
-        1,
-    )
 
 
 def write_tum(path, times: np.ndarray, poses: np.ndarray) -> Path:

@@ -8,8 +8,12 @@ for the focal length of the camera at hand (that is why intrinsics are required)
 
 Two ways in, with the same arithmetic (:func:`infer_frames`):
 
-* :class:`Odometry` -- streaming, one frame per :meth:`Odometry.step`, for live use;
+* :class:`Odometry` -- streaming, one frame per :meth:`Odometry.step`, for live use, or a
+  pipeline of frames with :meth:`Odometry.stream`;
 * :func:`run_sequence` -- a whole sequence in batches, written to disk (what ``undeepvo infer`` runs).
+
+Both take a checkpoint (the PyTorch networks) or an ``undeepvo export --fast`` folder (the int8
+fast path under ONNX Runtime, :class:`~undeepvo.inference.fast.FastEngine`).
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ from __future__ import annotations
 import json
 import time
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import ExitStack, nullcontext
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +32,17 @@ from undeepvo import __version__
 from undeepvo.data.kitti import write_image, write_poses
 from undeepvo.errors import ConfigError, DataError
 from undeepvo.geometry.camera import Camera
-from undeepvo.inference.engine import InferenceEngine, chain_poses, images_to_tensor
+from undeepvo.utils.precision import check_precision
+from undeepvo.utils.paths import (
+    check_distinct,
+    check_output_file,
+    check_output_folder,
+    has_entry,
+    is_within,
+    staged_file,
+    staged_folder,
+)
+from undeepvo.inference.engine import Engine, InferenceEngine, chain_poses, images_to_tensor
 from undeepvo.inference.io import (
     ImageSource,
     camera_to_cam0,
@@ -38,25 +53,35 @@ from undeepvo.inference.io import (
 )
 
 DEPTH_SIZES = ("input", "network")
-OUTPUT_NAMES = ("poses.txt", "poses_tum.txt", "trajectory.png", "infer.json", "depth", "depth_png")
+METADATA_NAME = "infer.json"  # written last: a folder with it is a finished `undeepvo infer` output
+OUTPUT_NAMES = ("poses.txt", "poses_tum.txt", "trajectory.png", METADATA_NAME, "depth", "depth_png")
 
 
-def load_engine(engine_or_checkpoint, device=None, precision: str = "fp32") -> InferenceEngine:
-    """An :class:`InferenceEngine` as given, or loaded from a checkpoint path (checked, see
-    :func:`undeepvo.training.checkpoint.load_checkpoint`) onto ``device`` (None: cuda when available)."""
-    if isinstance(engine_or_checkpoint, InferenceEngine):
+def load_engine(engine_or_checkpoint, device=None, precision: str = "fp32") -> Engine:
+    """An :class:`~undeepvo.inference.engine.Engine` as given; the fast path of an ``undeepvo export
+    --fast`` folder (:class:`~undeepvo.inference.fast.FastEngine`, CPU); or an
+    :class:`InferenceEngine` loaded from a checkpoint path (checked, see
+    :func:`undeepvo.models.checkpoint.load_checkpoint`) onto ``device`` (None: cuda when available)."""
+    if isinstance(engine_or_checkpoint, Engine):
         return engine_or_checkpoint
+    if Path(engine_or_checkpoint).is_dir():
+        from undeepvo.inference.fast import FastEngine
+
+        if device is not None and not str(device).startswith("cpu"):
+            raise ConfigError(f"--device {device}: the fast path of an export folder runs on the CPU")
+        if precision != "fp32":
+            raise ConfigError(f"--precision {precision} applies to a checkpoint; an export folder's fast path is int8")
+        return FastEngine.from_dir(engine_or_checkpoint)
     if device is None:
         device = "cuda" if torch.cuda.is_available() else "cpu"
     if str(device).startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError(f"--device {device}: CUDA is not available on this machine (use --device cpu)")
-    if precision not in ("fp32", "bf16"):
-        raise ConfigError(f"--precision must be fp32 or bf16, got {precision!r}")
+    check_precision(precision, torch.device(device).type, "--precision")
     return InferenceEngine.from_checkpoint(engine_or_checkpoint, device=device, precision=precision)
 
 
 def infer_frames(
-    engine: InferenceEngine,
+    engine: Engine,
     frames: torch.Tensor,
     previous: torch.Tensor | None,
     camera: Camera,
@@ -96,7 +121,8 @@ class Odometry:
     """Streaming monocular VO: feed frames one at a time.
 
     Args:
-        engine_or_checkpoint: an :class:`InferenceEngine` or a checkpoint path.
+        engine_or_checkpoint: an :class:`~undeepvo.inference.engine.Engine`, a checkpoint path, or
+            an ``undeepvo export --fast`` folder (the int8 fast path).
         camera: intrinsics of the frames that will be fed, at their own size.
         device, precision: used when loading a checkpoint (device None: cuda when available).
 
@@ -105,6 +131,10 @@ class Odometry:
         vo = Odometry("run/checkpoints/last.pt", Camera(718.9, 718.9, 607.2, 185.2, 1241, 376))
         for image in frames:                  # (H, W, 3) uint8
             T_w_k, depth = vo.step(image)     # (4, 4) float64, (h_net, w_net) float32 metres
+
+        vo = Odometry("export_dir", camera)   # `undeepvo export --fast`: the int8 CPU path
+        for T_w_k, depth in vo.stream(camera_frames):   # two frames in flight, one per core
+            ...
     """
 
     def __init__(self, engine_or_checkpoint, camera: Camera, device=None, precision: str = "fp32"):
@@ -131,20 +161,48 @@ class Odometry:
             ``T_w_k`` ``(4, 4)`` float64 (identity for the first frame) and depth
             ``(h_net, w_net)`` float32 metres (None with ``with_depth=False``).
         """
+        frame = self._network_frame(image, len(self._poses))
+        relative, depth = infer_frames(self.engine, frame, self._previous, self.camera, with_depth)
+        self._previous = frame
+        return self._add(relative, depth)
+
+    def stream(self, images, with_depth: bool = True):
+        """:meth:`step` for each of ``images`` (an iterable of frames), yielding ``(T_w_k, depth)`` in
+        order. With the fast path, up to ``engine.workers`` frames are computed at once, each on
+        its own core: both cores' throughput, at the latency of one frame on one core (the frames
+        are read that far ahead). With a PyTorch engine, frames are computed one at a time."""
+        first = len(self._poses)
+
+        def jobs():
+            for i, image in enumerate(images):
+                frame = self._network_frame(image, first + i)
+                yield self._previous, frame
+                self._previous = frame
+
+        def work(job):
+            previous, frame = job
+            return infer_frames(self.engine, frame, previous, self.camera, with_depth)
+
+        for relative, depth in self.engine.map_ordered(work, jobs()):
+            yield self._add(relative, depth)
+
+    def _network_frame(self, image, index: int) -> torch.Tensor:
+        """Frame ``index`` ``(H, W, 3)`` uint8 checked and resized to ``(1, 3, h_net, w_net)``."""
         image = np.asarray(image)
         if image.dtype != np.uint8 or image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] != 3):
             raise ValueError(f"image must be (H, W, 3) or (H, W) uint8, got {image.shape} {image.dtype}")
         h, w = image.shape[:2]
         if (w, h) != (self.camera.width, self.camera.height):
             raise DataError(
-                f"frame {len(self._poses)}: size {w}x{h} differs from the camera's "
+                f"frame {index}: size {w}x{h} differs from the camera's "
                 f"{self.camera.width}x{self.camera.height} (intrinsics are for that size)"
             )
-        frame = images_to_tensor([image], self.engine.size)
-        relative, depth = infer_frames(self.engine, frame, self._previous, self.camera, with_depth)
+        return images_to_tensor([image], self.engine.size)
+
+    def _add(self, relative: np.ndarray, depth: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+        """Chain the next frame's ``T_(k-1)_k`` ``(1, 4, 4)`` (``(0, 4, 4)`` for the first frame)."""
         pose = np.eye(4) if not self._poses else self._poses[-1] @ relative[0]
         self._poses.append(pose)
-        self._previous = frame
         return pose.copy(), (depth[0] if depth is not None else None)
 
 
@@ -153,45 +211,18 @@ class Odometry:
 # ---------------------------------------------------------------------------------------------
 
 
-def prepare_output_dir(out_dir) -> Path:
-    """Create ``out_dir``; clear the per-frame maps of an earlier ``infer`` run there.
-
-    Stale depth maps from a longer earlier run would otherwise be scored by ``eval depth`` along
-    with the new ones, so they are removed -- but only in a folder that ``infer.json`` marks as
-    ours. A folder holding our output names without it is refused rather than overwritten.
-    """
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise DataError(f"{out}: --out exists and is not a folder")
-    ours = (out / "infer.json").is_file()
-    if not ours:
-        clashes = [name for name in OUTPUT_NAMES if (out / name).exists()]
-        if clashes:
-            raise DataError(
-                f"{out}: --out already holds {', '.join(clashes)} but no infer.json (not an earlier "
-                "`undeepvo infer` output); choose an empty or new folder"
-            )
-    for sub, suffix in (("depth", ".npy"), ("depth_png", ".png")):
-        folder = out / sub
-        if ours and folder.is_dir():
-            for f in folder.iterdir():
-                if f.is_file() and f.suffix == suffix:
-                    f.unlink()
-    out.mkdir(parents=True, exist_ok=True)
-    return out
-
-
 def _chunks(source: ImageSource, count: int, batch: int, size):
-    """Yield ``(stems, tensor (n, 3, h, w))`` of up to ``batch`` frames."""
+    """Yield ``(stems, images, tensor (n, 3, h, w))`` of up to ``batch`` frames (``images``: the
+    frames as read, ``(H, W, 3)`` uint8, for the video)."""
     stems, images = [], []
     for stem, image in source.frames(count):
         stems.append(stem)
         images.append(image)
         if len(images) == batch:
-            yield stems, images_to_tensor(images, size)
+            yield stems, images, images_to_tensor(images, size)
             stems, images = [], []
     if images:
-        yield stems, images_to_tensor(images, size)
+        yield stems, images, images_to_tensor(images, size)
 
 
 def _prefetched(iterator):
@@ -222,10 +253,6 @@ def _ground_truth_path(source: ImageSource) -> Path | None:
     return candidate if candidate.is_file() else None
 
 
-def _camera_dict(cam: Camera) -> dict:
-    return {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy, "width": cam.width, "height": cam.height}
-
-
 def run_sequence(
     source,
     checkpoint_or_engine,
@@ -243,19 +270,27 @@ def run_sequence(
     fps: float | None = None,
     plot: bool = True,
     progress: bool = True,
+    video=None,
 ) -> dict:
     """Odometry and depth over a whole sequence, written to ``out_dir``.
 
     Args:
         source: a KITTI sequence folder, a folder of images, a video file, or an :class:`ImageSource`.
-        checkpoint_or_engine: checkpoint path or :class:`InferenceEngine` (then ``device`` and
-            ``precision`` are the engine's own). device: None picks cuda when available.
+        checkpoint_or_engine: checkpoint path, ``undeepvo export --fast`` folder, or
+            :class:`~undeepvo.inference.engine.Engine` (then ``device`` and ``precision`` are the engine's own). device: None picks cuda when available.
         camera: intrinsics at the images' size (:class:`Camera`, ``"fx,fy,cx,cy"`` or 4 numbers);
             None: from ``calib`` or the sequence's ``calib.txt``.
         calib: a KITTI calib.txt; ``camera_index`` picks its ``P`` row and the camera of a sequence folder.
         batch: frames per network call. depth: write depth maps. depth_size: ``"input"`` (the
             images' size, so ``eval depth`` compares against GT directly) or ``"network"``.
         max_frames: use only the first frames. fps: timestamps for TUM output (see :func:`frame_times`).
+        video: an ``.mp4`` path, or None: also write image | depth | top view of the trajectory so far
+            per frame, at the input's frame rate (:class:`undeepvo.inference.video.TrajectoryVideo`).
+
+    The outputs are written into a temporary folder beside ``out_dir`` that replaces it once
+    complete (a failed or interrupted run leaves ``out_dir`` as it was, never a partial result);
+    ``out_dir`` must be new, empty or an earlier ``infer`` output, and must not be or hold an
+    input (see :mod:`undeepvo.utils.paths`). A ``video`` outside ``out_dir`` is staged the same way.
 
     Writes (in ``out_dir``): ``poses.txt`` (KITTI, 12 numbers a line; in cam0's convention when a
     calib is known, like ``poses/NN.txt``), ``poses_tum.txt`` (same poses, ``t tx ty tz qx qy qz qw``),
@@ -264,8 +299,66 @@ def run_sequence(
     Returns:
         The metadata written to ``infer.json``: frames, intrinsics, focal scale, ``pose_frame``
         (``"cam0"`` or ``"camera"``: the input camera's own frame), timing (``frames_per_s``
-        end to end, ``network_frames_per_s``), ``path_length_m`` and ``paths`` (name -> file).
+        end to end, ``network_frames_per_s``), ``path_length_m``, ``video`` (see
+        :meth:`~undeepvo.inference.video.TrajectoryVideo.info`; None without one) and ``paths`` (name -> file).
     """
+    source_path = source.path if isinstance(source, ImageSource) else Path(source)
+    inputs = {"SOURCE": source_path, "--calib": calib,
+              "--checkpoint": None if isinstance(checkpoint_or_engine, Engine) else checkpoint_or_engine}
+    final = Path(out_dir)
+    check_output_folder(final, "--out", inputs=inputs, ours=is_infer_output, staged=True,
+                        what=f"an earlier `undeepvo infer` output (no {METADATA_NAME}, or files infer did not write)")
+    check_distinct({"--out": final, "--video": video})
+    video_inside = video is not None and is_within(video, final)
+    if video is not None and not video_inside:
+        check_output_file(video, "--video", inputs=inputs, what="a video")
+    options = dict(calib=calib, camera_index=camera_index, batch=batch, device=device, precision=precision, depth=depth,
+                   depth_size=depth_size, max_frames=max_frames, fps=fps, plot=plot, progress=progress)
+    with staged_folder(final) as stage, ExitStack() as files:
+        if video is None:
+            staged_video = None
+        elif video_inside:
+            staged_video = stage / Path(video).resolve().relative_to(final.resolve())
+        else:
+            staged_video = files.enter_context(staged_file(video))
+        summary = _run_into(source, checkpoint_or_engine, stage, camera, video=staged_video, **options)
+        # Name the final places, not the temporary ones, in the summary and infer.json.
+        moved = {str(stage): str(final)} | ({str(staged_video): str(video)} if staged_video is not None else {})
+        summary["paths"] = {k: _moved(v, moved) for k, v in summary["paths"].items()}
+        if summary["video"]:
+            summary["video"]["path"] = _moved(summary["video"]["path"], moved)
+        (stage / METADATA_NAME).write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def is_infer_output(folder) -> bool:
+    """Whether ``folder`` is an earlier ``infer`` output and nothing else, so that replacing it as a
+    whole loses nothing of the user's: it has ``infer.json``, and each entry is an output name or
+    a file that ``infer.json`` lists (the video)."""
+    folder = Path(folder)
+    if not has_entry(METADATA_NAME)(folder):
+        return False
+    try:
+        listed = json.loads((folder / METADATA_NAME).read_text()).get("paths", {}).values()
+    except (OSError, ValueError, AttributeError):
+        listed = []
+    allowed = set(OUTPUT_NAMES) | {Path(p).name for p in listed if Path(p).parent.resolve() == folder.resolve()}
+    return all(entry.name in allowed for entry in folder.iterdir())
+
+
+def _moved(path: str, moved: dict) -> str:
+    """``path`` after the renames ``{old: new}`` (of a folder it lies in, or of the file itself)."""
+    for old, new in moved.items():
+        if path == old or path.startswith(old + "/"):
+            return new + path[len(old):]
+    return path
+
+
+def _run_into(source, checkpoint_or_engine, out_dir, camera=None, *, calib=None, camera_index: int = 2, batch: int = 8,
+              device=None, precision: str = "fp32", depth: bool = True, depth_size: str = "input",
+              max_frames: int | None = None, fps: float | None = None, plot: bool = True, progress: bool = True,
+              video=None) -> dict:
+    """The work of :func:`run_sequence`, written into the empty folder ``out_dir``."""
     if batch < 1:
         raise ConfigError(f"--batch must be >= 1, got {batch}")
     if depth_size not in DEPTH_SIZES:
@@ -278,10 +371,16 @@ def run_sequence(
         raise DataError(f"{source.path}: {len(source)} frame(s); odometry needs at least two images")
     setup = resolve_camera(source, camera, calib, camera_index)
     times, times_from = frame_times(source, count, fps)
+    gt_path = _ground_truth_path(source) if setup.T_cam0_camera is not None else None
+    video_out = None
+    if video is not None:
+        from undeepvo.data.kitti import read_poses
+        from undeepvo.inference.video import TrajectoryVideo, frame_rate
+
+        video_out = TrajectoryVideo(video, frame_rate(times), setup.T_cam0_camera,
+                                    read_poses(gt_path)[:count] if gt_path is not None else None)
     engine = load_engine(checkpoint_or_engine, device, precision)
-    out = prepare_output_dir(out_dir)
-    # Mark the folder as ours at once, so a run that fails half-way can be rerun into it.
-    (out / "infer.json").write_text(json.dumps({"status": "running", "source": str(source.path)}) + "\n")
+    out = Path(out_dir)
     depth_dir, png_dir = out / "depth", out / "depth_png"
     if depth:
         depth_dir.mkdir(exist_ok=True)
@@ -295,14 +394,18 @@ def run_sequence(
     relative: list[np.ndarray] = []
     previous = None
     writes = []
-    with ThreadPoolExecutor(max_workers=2) as writer, Progress(count, "infer", unit="frame", enabled=progress) as bar:
-        for stems, frames in _prefetched(_chunks(source, count, batch, engine.size)):
+    label = "infer" if video is None else "infer + video"
+    with ThreadPoolExecutor(max_workers=2) as writer, Progress(count, label, unit="frame", enabled=progress) as bar, \
+            video_out or nullcontext():
+        for stems, images, frames in _prefetched(_chunks(source, count, batch, engine.size)):
             tick = time.perf_counter()
-            rel, maps = infer_frames(engine, frames, previous, setup.camera, depth, write_size)
+            rel, maps = infer_frames(engine, frames, previous, setup.camera, depth or video is not None, write_size)
             network_seconds += time.perf_counter() - tick
             relative.append(rel)
             previous = frames[-1:]
-            if maps is not None:
+            if video_out is not None:
+                video_out.add(images, maps, rel)
+            if depth:
                 writes += [writer.submit(_write_depth_frame, depth_dir, png_dir, s, d) for s, d in zip(stems, maps)]
                 # Bound the queue (memory) and surface write errors early.
                 while len(writes) > 4 * batch:
@@ -319,10 +422,9 @@ def run_sequence(
         poses, pose_frame = camera_to_cam0(poses_camera, setup.T_cam0_camera), "cam0"
     else:
         poses, pose_frame = poses_camera, "camera"
-    paths = {"poses": out / "poses.txt", "poses_tum": out / "poses_tum.txt", "metadata": out / "infer.json"}
+    paths = {"poses": out / "poses.txt", "poses_tum": out / "poses_tum.txt", "metadata": out / METADATA_NAME}
     write_poses(paths["poses"], poses)
     write_tum(paths["poses_tum"], times, poses)
-    gt_path = _ground_truth_path(source) if pose_frame == "cam0" else None
     if plot:
         from undeepvo.data.kitti import read_poses
         from undeepvo.inference.plots import plot_top_view
@@ -334,6 +436,8 @@ def run_sequence(
         )
     if depth:
         paths["depth"], paths["depth_png"] = depth_dir, png_dir
+    if video_out is not None:
+        paths["video"] = video_out.path
 
     steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
     summary = {
@@ -341,16 +445,16 @@ def run_sequence(
         "undeepvo_version": __version__,
         "source": str(source.path),
         "source_kind": source.kind,
-        "checkpoint": str(checkpoint_or_engine) if not isinstance(checkpoint_or_engine, InferenceEngine) else None,
+        "checkpoint": str(checkpoint_or_engine) if not isinstance(checkpoint_or_engine, Engine) else None,
         "checkpoint_step": getattr(engine, "checkpoint_step", None),
         "frames": count,
         "first_frame": source.stems[0],
         "last_frame": source.stems[count - 1],
         "image_size": list(source.size),
         "network_size": list(engine.size),
-        "intrinsics": _camera_dict(setup.camera),
+        "intrinsics": setup.camera.to_dict(),
         "intrinsics_from": setup.intrinsics_from,
-        "train_camera": _camera_dict(engine.train_camera),
+        "train_camera": engine.train_camera.to_dict(),
         "focal_scale": engine.focal_scale(setup.camera),
         "camera_index": camera_index if setup.calib_path is not None else None,
         "pose_frame": pose_frame,
@@ -366,7 +470,7 @@ def run_sequence(
         "frames_per_s": count / elapsed if elapsed > 0 else None,
         "network_seconds": network_seconds,
         "network_frames_per_s": count / network_seconds if network_seconds > 0 else None,
+        "video": video_out.info() if video_out is not None else None,
         "paths": {k: str(v) for k, v in paths.items()},
     }
-    paths["metadata"].write_text(json.dumps(summary, indent=2) + "\n")
     return summary

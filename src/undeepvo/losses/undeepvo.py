@@ -33,6 +33,12 @@ def _resize(image: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
     return F.interpolate(image, size=like.shape[-2:], mode="area")
 
 
+def _upsample(depth: torch.Tensor, size) -> torch.Tensor:
+    if depth.shape[-2:] == tuple(size):
+        return depth
+    return F.interpolate(depth, size=size, mode="bilinear", align_corners=False)
+
+
 def undeepvo_loss(images: dict, depths: dict, poses: dict, K: torch.Tensor, baseline: torch.Tensor, weights: dict):
     """Total loss and its terms.
 
@@ -48,17 +54,25 @@ def undeepvo_loss(images: dict, depths: dict, poses: dict, K: torch.Tensor, base
         over scales, before the term weight) and finest-scale synthesised images for logging.
     """
     num_scales = int(weights["num_scales"])
+    full_resolution = bool(weights["full_resolution"])
     H, W = images["left_k"].shape[-2:]
     sums = {name: images["left_k"].new_zeros(()) for name in TERMS}
     sides = ("left", "right") if weights.get("temporal_both_sides", True) else ("left",)
     T = {side: pose_vec_to_matrix(poses[side].float()) for side in sides}
     visuals = {}
     for s in range(num_scales):
-        like = depths["left_k"][s]
-        h, w = like.shape[-2:]
-        K_s = scale_intrinsics(K.float(), w / W, h / H)
-        img = {name: _resize(im.float(), like) for name, im in images.items()}
-        d = {name: pyramid[s].float() for name, pyramid in depths.items()}
+        if full_resolution:
+            # The paper's last stage (and Monodepth2's): every scale's depth is upsampled to the
+            # input size and compared there, so coarse scales no longer see blurred images.
+            K_s = K.float()
+            img = {name: im.float() for name, im in images.items()}
+            d = {name: _upsample(pyramid[s].float(), (H, W)) for name, pyramid in depths.items()}
+        else:
+            like = depths["left_k"][s]
+            h, w = like.shape[-2:]
+            K_s = scale_intrinsics(K.float(), w / W, h / H)
+            img = {name: _resize(im.float(), like) for name, im in images.items()}
+            d = {name: pyramid[s].float() for name, pyramid in depths.items()}
         for t in ("k", "k1"):
             disp_l, disp_r = stereo_disparities(d[f"left_{t}"], d[f"right_{t}"], K_s, baseline.float())
             photo, l_from_r, _ = spatial_photometric_loss(img[f"left_{t}"], img[f"right_{t}"], disp_l, disp_r, weights["ssim_weight"])
@@ -75,7 +89,11 @@ def undeepvo_loss(images: dict, depths: dict, poses: dict, K: torch.Tensor, base
             sums["geometric_registration"] = sums["geometric_registration"] + geo
             if s == 0 and side == "left":
                 visuals["left_k_from_k1"] = synth_k.detach()
-        smooth = sum(edge_aware_smoothness(d[name], img[name]) for name in d) / 2**s
+        # Smoothness always at each scale's own resolution (as Monodepth2 does): an upsampled
+        # depth map is smooth by construction.
+        native = {name: pyramid[s].float() for name, pyramid in depths.items()}
+        native_img = {name: _resize(im.float(), native[name]) for name, im in images.items()} if full_resolution else img
+        smooth = sum(edge_aware_smoothness(native[name], native_img[name]) for name in native) / 2**s
         sums["smoothness"] = sums["smoothness"] + smooth
     sums = {k: v / num_scales for k, v in sums.items()}
     sums["pose_consistency"] = pose_consistency_loss(
@@ -90,7 +108,7 @@ class UnDeepVOLoss(nn.Module):
 
     def __init__(self, weights: dict):
         super().__init__()
-        missing = [k for k in TERMS + ("ssim_weight", "num_scales", "pose_lambda_p", "pose_lambda_o") if k not in weights]
+        missing = [k for k in TERMS + ("ssim_weight", "num_scales", "pose_lambda_p", "pose_lambda_o", "full_resolution") if k not in weights]
         if missing:
             raise ValueError(f"loss weights missing: {missing}")
         self.weights = dict(weights)

@@ -24,7 +24,10 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from undeepvo.config import DEFAULT_CONFIG, DEFAULT_SIZE
 from undeepvo.models.layers import check_input, conv, normalize_images, scaled_channels
+
+_MODEL = DEFAULT_CONFIG["model"]
 
 ENCODER_CHANNELS = (32, 64, 128, 256, 512, 512, 512)
 ENCODER_KERNELS = (7, 5, 3, 3, 3, 3, 3)
@@ -48,7 +51,9 @@ class DepthNet(nn.Module):
         (sizes rounded up for odd dimensions). In eval mode, :meth:`predict` returns only the finest.
     """
 
-    def __init__(self, size=(416, 128), width: float = 1.0, min_depth: float = 0.5, max_depth: float = 100.0, norm: str = "none", padding: str = "zeros"):
+    # Defaults are the config's (DEFAULT_CONFIG["model"]): a network built directly is the documented one.
+    def __init__(self, size=DEFAULT_SIZE, width: float = _MODEL["width"], min_depth: float = _MODEL["min_depth"],
+                 max_depth: float = _MODEL["max_depth"], norm: str = _MODEL["norm"], padding: str = _MODEL["padding"]):
         super().__init__()
         if not 0 < min_depth < max_depth:
             raise ValueError(f"need 0 < min_depth < max_depth, got {min_depth}, {max_depth}")

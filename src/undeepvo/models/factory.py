@@ -10,12 +10,11 @@ def build_models(config: dict) -> tuple[DepthNet, PoseNet]:
     """``(depth_net, pose_net)`` for ``config["data"]["size"]`` and ``config["model"]``."""
     size = tuple(config["data"]["size"])
     m = config["model"]
-    norm = m.get("norm", "none")
-    padding = m.get("padding", "zeros")  # checkpoints from before the option used zeros
+    norm, padding = m["norm"], m["padding"]  # stored configs are completed first (config.complete_config)
     depth_net = DepthNet(size, width=m["width"], min_depth=m["min_depth"], max_depth=m["max_depth"], norm=norm, padding=padding)
     pose_width = m["width"] if m.get("pose_width") is None else m["pose_width"]
     pose_net = PoseNet(
         size, width=pose_width, translation_scale=m["translation_scale"], rotation_scale=m["rotation_scale"],
-        norm=norm, padding=padding,
+        norm=norm, padding=padding, mirror_equivariant=m["pose_mirror_equivariant"],
     )
     return depth_net, pose_net

@@ -14,11 +14,18 @@ import math
 import torch
 import torch.nn as nn
 
+from undeepvo.config import DEFAULT_CONFIG, DEFAULT_SIZE
 from undeepvo.models.layers import check_input, conv, normalize_images, scaled_channels
+
+_MODEL = DEFAULT_CONFIG["model"]
 
 POSE_CHANNELS = (16, 32, 64, 128, 256, 256, 512)
 POSE_KERNELS = (7, 5, 3, 3, 3, 3, 3)
 FC_WIDTH = 512
+# How a pose vector (tx, ty, tz, rx, ry, rz) changes when the scene is mirrored left-right
+# (x -> -x): T -> M T M with M = diag(-1, 1, 1). Translation x flips; of R = Rz Ry Rx, the
+# rotations about y (yaw) and z (roll) flip and the one about x (pitch) stays.
+MIRROR_SIGNS = (-1.0, 1.0, 1.0, 1.0, -1.0, -1.0)
 
 
 class PoseNet(nn.Module):
@@ -31,15 +38,26 @@ class PoseNet(nn.Module):
             set the initial step size in metres and radians; they keep the two heads well conditioned.
         norm: "none" (the paper) or "batch" (BatchNorm after each convolution).
         padding: "zeros" (the paper) or "replicate" (see :func:`undeepvo.models.layers.conv`).
+        mirror_equivariant: average the prediction for a pair with the mirrored prediction for the
+            mirrored pair, ``p = (f(a, b) + S f(flip a, flip b)) / 2`` with ``S`` =
+            :data:`MIRROR_SIGNS`, so that mirroring the input mirrors the output exactly. A network
+            that cannot yet tell a left turn from a right one then predicts no turn, instead of one
+            sign for every turn (a local minimum of the photometric loss: see the README). Costs a
+            second pass of the encoder on the flipped pair.
 
     Shapes:
         forward(frame_k ``(B, 3, H, W)``, frame_k1 ``(B, 3, H, W)``) -> ``(B, 6)`` as
         ``(tx, ty, tz, rx, ry, rz)`` in metres and radians.
     """
 
-    def __init__(self, size=(416, 128), width: float = 1.0, translation_scale: float = 0.1, rotation_scale: float = 0.01, norm: str = "none", padding: str = "zeros"):
+    # Defaults are the config's (DEFAULT_CONFIG["model"]): a network built directly is the documented one.
+    def __init__(self, size=DEFAULT_SIZE, width: float = _MODEL["width"], translation_scale: float = _MODEL["translation_scale"],
+                 rotation_scale: float = _MODEL["rotation_scale"], norm: str = _MODEL["norm"], padding: str = _MODEL["padding"],
+                 mirror_equivariant: bool = _MODEL["pose_mirror_equivariant"]):
         super().__init__()
         self.size = (int(size[0]), int(size[1]))
+        self.mirror_equivariant = bool(mirror_equivariant)
+        self.register_buffer("mirror_signs", torch.tensor(MIRROR_SIGNS), persistent=False)
         self.translation_scale = float(translation_scale)
         self.rotation_scale = float(rotation_scale)
         layers, in_ch = [], 6
@@ -69,6 +87,14 @@ class PoseNet(nn.Module):
         check_input(frame_k, 3, self.size, "PoseNet")
         check_input(frame_k1, 3, self.size, "PoseNet")
         x = normalize_images(torch.cat([frame_k, frame_k1], 1))
+        if not self.mirror_equivariant:
+            return self._pose(x)
+        B = x.shape[0]
+        both = self._pose(torch.cat([x, x.flip(-1)], 0))  # one batched pass for both
+        return 0.5 * (both[:B] + both[B:] * self.mirror_signs)
+
+    def _pose(self, x: torch.Tensor) -> torch.Tensor:
+        """Raw pose vectors ``(B, 6)`` float32 from normalised stacked pairs ``(B, 6, H, W)``."""
         features = self.encoder(x).flatten(1)
         t = self.translation_head(features) * self.translation_scale
         r = self.rotation_head(features) * self.rotation_scale

@@ -22,10 +22,11 @@ that ``import undeepvo.synth`` (e.g. by the CLI's argument parser) does not pull
 
 import importlib
 
+from undeepvo.config import DEFAULT_SIZE  # noqa: F401  (re-exported: the world's image size is the network's)
+
 DEFAULT_TRAIN_SEQUENCES = ("00", "01", "02", "03", "04", "05", "06", "07", "08")
 DEFAULT_TEST_SEQUENCES = ("09", "10")  # held out, like KITTI's odometry evaluation sequences
 DEFAULT_FRAMES = 200  # per sequence, at 10 Hz
-DEFAULT_SIZE = (416, 128)  # (width, height)
 
 _LAZY = {
     "cast_rays": "render",

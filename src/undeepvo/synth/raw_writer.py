@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from undeepvo.config import DEFAULT_SIZE
 from undeepvo.data.kitti import write_depth_png, write_image
 from undeepvo.data.kitti_raw import (
     RawCameraCalib,
@@ -99,7 +100,7 @@ def _grey(rgb: np.ndarray) -> np.ndarray:
     return ((rgb.astype(np.uint32) @ weights + 500) // 1000).astype(np.uint8)
 
 
-def write_raw_drive(out_dir, *, frames: int = 20, size=(416, 128), seed: int = 0, sequence: str = "00",
+def write_raw_drive(out_dir, *, frames: int = 20, size=DEFAULT_SIZE, seed: int = 0, sequence: str = "00",
                     date: str = DEFAULT_DATE, drive: int = 1, azimuth_steps: int = DEFAULT_AZIMUTH_STEPS,
                     lidar: bool = True, on_frame=None) -> dict:
     """Render one synthetic drive into the KITTI raw layout (module docstring).

@@ -10,10 +10,7 @@ same steps as one that was never interrupted.
 
 from __future__ import annotations
 
-import contextlib
 import json
-import math
-import os
 import time
 import warnings
 from pathlib import Path
@@ -22,13 +19,17 @@ import torch
 from torch.nn.parallel import DistributedDataParallel as DDP
 from torch.utils.data import DataLoader
 
-from undeepvo.config import validate_config
+from undeepvo.config import complete_config, resolve_config, validate_config
 from undeepvo.errors import ConfigError, DataError, TrainingDiverged
 from undeepvo.losses.undeepvo import TERMS, UnDeepVOLoss
 from undeepvo.models.undeepvo import IMAGE_KEYS, UnDeepVO
-from undeepvo.training.checkpoint import load_checkpoint, load_state_checked, save_checkpoint
-from undeepvo.training.distributed import DistInfo, all_finite, barrier, cleanup, init_distributed
+from undeepvo.models.checkpoint import load_checkpoint, load_model_state, model_payload, save_checkpoint
+from undeepvo.training.distributed import DistInfo, barrier, cleanup, init_distributed
+from undeepvo.training.interrupt import StopSignals, interrupted
+from undeepvo.training.run_folder import check_run_folder, clear_run_folder, with_absolute_paths
 from undeepvo.training.sampler import ResumableDistributedSampler
+from undeepvo.training.step import TrainStep, should_compile
+from undeepvo.utils.precision import check_precision
 from undeepvo.utils.progress import Progress
 
 
@@ -80,6 +81,43 @@ def reference_camera(cameras):
     return Camera(median("fx"), median("fy"), median("cx"), median("cy"), first.width, first.height)
 
 
+class BudgetPlan:
+    """Plans a run's total steps so that it ends at a wall-clock budget.
+
+    The LR schedule needs a length from the first steps, but those are the slowest (allocator and
+    thread warm-up, compilation): planned from steps 3-6 only, a 58-minute budget ended after 42.
+    So the plan is remade from the speed since the last plan at each step of :data:`REPLAN_AT`,
+    for as long as the LR is still at its first value (the schedule stays the paper's). Elapsed
+    time, compilation included, is taken off the budget.
+    """
+
+    def __init__(self, minutes: float, start_time: float, lr_halvings_every: float):
+        self.seconds = minutes * 60.0
+        self.start_time = start_time
+        self.lr_halvings_every = lr_halvings_every
+        self.measured = 0  # applied steps seen by observe()
+        self.window: tuple[float, int] | None = None  # (time, measured steps) at the last plan
+
+    def over(self) -> bool:
+        return time.perf_counter() >= self.start_time + self.seconds
+
+    def observe(self, step: int, total_steps: int | None) -> int | None:
+        """After each applied step: the (re)planned total, or ``total_steps`` unchanged."""
+        self.measured += 1
+        if self.measured == 2:
+            self.window = (time.perf_counter(), 2)  # the first step (warm-up, compiling) is not a speed
+        if self.measured not in REPLAN_AT:
+            return total_steps
+        now = time.perf_counter()
+        per_step = (now - self.window[0]) / (self.measured - self.window[1])
+        self.window = (now, self.measured)
+        remaining = self.seconds - (now - self.start_time)
+        planned = step + max(1, int(remaining / per_step))
+        if total_steps is None or step < planned * self.lr_halvings_every:
+            return planned
+        return total_steps
+
+
 class Trainer:
     """Owns the model, optimizer, data and run folder of one training run.
 
@@ -89,34 +127,48 @@ class Trainer:
         resume: continue from ``out_dir/checkpoints/last.pt`` (its config wins).
         device: "cpu", "cuda" or None (auto).
         progress: show a progress bar on rank 0.
+        overwrite: replace an earlier run in ``out_dir`` (without it or ``resume``, one is refused;
+            see :mod:`undeepvo.training.run_folder`).
+        data_root: on resume, where the run's dataset is now (None: where it was).
+
+    SIGINT and SIGTERM stop :meth:`run` after the current step with a checkpoint (see
+    :mod:`undeepvo.training.interrupt`).
     """
 
-    def __init__(self, config: dict, out_dir, resume: bool = False, device: str | None = None, progress: bool = True):
+    def __init__(self, config: dict, out_dir, resume: bool = False, device: str | None = None, progress: bool = True,
+                 overwrite: bool = False, data_root=None):
         self.out_dir = Path(out_dir)
         self.ckpt_path = self.out_dir / "checkpoints" / "last.pt"
+        # Before any rank builds anything (rank 0 writes only after DDP's first collective).
+        inputs = {"--data": config["data"]["root"]} if not resume else None
+        if inputs is not None and config["train"].get("init_from"):
+            inputs["--finetune"] = config["train"]["init_from"]  # --overwrite must not delete it
+        check_run_folder(self.out_dir, resume=resume, overwrite=overwrite, inputs=inputs)
+        self.overwrite = overwrite
         self.dist: DistInfo = init_distributed(device)
         self.payload = None
         if resume:
-            if not self.ckpt_path.is_file():
-                raise ConfigError(f"--resume: {self.ckpt_path} not found (nothing to resume)")
             self.payload = load_checkpoint(self.ckpt_path)
-            config = self.payload["config"]
+            config = complete_config(self.payload["config"])
+        config = with_absolute_paths(config, data_root, resumed=resume)
         validate_config(config)
         self.config = config
         self.tcfg = config["train"]
         self.show_progress = progress and self.dist.is_main
         if self.tcfg["threads"]:
             torch.set_num_threads(int(self.tcfg["threads"]))
-        if self.tcfg["precision"] == "fp16" and self.dist.device.type != "cuda":
-            raise ConfigError("train.precision=fp16 needs a CUDA GPU; use bf16 or fp32 on the CPU")
+        check_precision(self.tcfg["precision"], self.dist.device.type, "train.precision")
         self.step, self.epoch, self.epoch_step, self.bad_steps = 0, 0, 0, 0
         self.total_steps: int | None = None
         self.last_val: dict = {}
+        self._val_cache: dict = {}  # resized validation frames, kept between validations
         torch.manual_seed(self.tcfg["seed"])
         self._build_data()
         self._build_model()
         if self.payload is not None:
             self._restore(self.payload)
+        elif self.tcfg["init_from"]:
+            self._initialise_from(Path(self.tcfg["init_from"]))
         self.writer = None
 
     # -- construction ----------------------------------------------------------------------
@@ -128,7 +180,13 @@ class Trainer:
         if not data["root"]:
             raise ConfigError("data.root is not set (give --data DIR)")
         self.root = Path(data["root"])
-        self.train_sequences, self.val_sequences = resolve_sequences(self.root, self.config)
+        if data.get("split"):  # configs of runs from before data.split have no such key
+            from undeepvo.data.kitti_raw import split_sequences
+
+            self.train_sequences = split_sequences(self.root, data["split"], "train", tuple(data["cameras"]))
+            self.val_sequences = list(data["val_sequences"] or [])
+        else:
+            self.train_sequences, self.val_sequences = resolve_sequences(self.root, self.config)
         self.dataset = StereoPairDataset(
             self.root,
             self.train_sequences,
@@ -184,10 +242,10 @@ class Trainer:
             lambda step: step_lr_factor(step, self.total_steps, self.tcfg["lr_halvings_every"]) if self.total_steps else 1.0,
         )
         self.scaler = torch.amp.GradScaler(dev.type, enabled=self.tcfg["precision"] == "fp16")
+        self._build_step(compile=False)  # run() compiles once it knows the run's length
 
     def _restore(self, payload: dict) -> None:
-        load_state_checked(self.model.depth_net, payload["models"]["depth"], self.ckpt_path, "depth network")
-        load_state_checked(self.model.pose_net, payload["models"]["pose"], self.ckpt_path, "pose network")
+        load_model_state(payload, self.model.depth_net, self.model.pose_net, self.ckpt_path)
         self.optimizer.load_state_dict(payload["optimizer"])
         self.scheduler.load_state_dict(payload["scheduler"])
         self.scaler.load_state_dict(payload["scaler"])
@@ -200,22 +258,23 @@ class Trainer:
         if torch.cuda.is_available() and rng.get("cuda"):
             torch.cuda.set_rng_state_all(rng["cuda"])
 
+    def _initialise_from(self, path: Path) -> None:
+        """Start from the weights of another run (fine-tuning): networks only, a fresh optimizer."""
+        load_model_state(load_checkpoint(path), self.model.depth_net, self.model.pose_net, path)
+
     # -- checkpoints -----------------------------------------------------------------------
 
     def state(self) -> dict:
-        cam = self.train_camera
+        """The training checkpoint: the model payload plus everything the loop needs to resume exactly."""
         return {
-            "config": self.config,
-            "models": {"depth": self.model.depth_net.state_dict(), "pose": self.model.pose_net.state_dict()},
+            **model_payload(self.config, self.model.depth_net, self.model.pose_net, self.train_camera, self.step),
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
             "scaler": self.scaler.state_dict(),
-            "step": self.step,
             "epoch": self.epoch,
             "epoch_step": self.epoch_step,
             "total_steps": self.total_steps,
             "bad_steps": self.bad_steps,
-            "train_camera": {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy, "width": cam.width, "height": cam.height},
             "val": self.last_val,
             "rng": {
                 "torch": torch.get_rng_state(),
@@ -229,13 +288,6 @@ class Trainer:
 
     # -- one step --------------------------------------------------------------------------
 
-    def _autocast(self):
-        precision = self.tcfg["precision"]
-        if precision == "fp32":
-            return contextlib.nullcontext()
-        dtype = torch.bfloat16 if precision == "bf16" else torch.float16
-        return torch.autocast(device_type=self.dist.device.type, dtype=dtype)
-
     def _to_device(self, batch: dict) -> dict:
         out = {}
         for key, value in batch.items():
@@ -245,127 +297,127 @@ class Trainer:
             out[key] = value
         return out
 
+    def _build_step(self, compile: bool) -> None:
+        self.step_fn = TrainStep(
+            self.ddp, self.model, self.loss_fn, self.optimizer, self.scaler, precision=self.tcfg["precision"],
+            dist=self.dist, grad_clip=self.tcfg["grad_clip"], compile=compile,
+        )
+
     def compute_loss(self, batch: dict):
         """Forward both networks and the full loss. Returns ``(total, terms, visuals, depths)``."""
-        with self._autocast():
-            depths, poses = self.ddp(batch)
-        images = {k: batch[k] for k in IMAGE_KEYS}
-        total, terms, visuals = self.loss_fn(images, depths, poses, batch["K"], batch["baseline"])
-        return total, terms, visuals, depths
+        return self.step_fn.compute_loss(batch)
 
     def train_step(self, batch: dict) -> tuple[bool, torch.Tensor, dict, dict, dict]:
         """One optimisation step; returns ``(applied, loss, terms, visuals, depths)``.
 
         The step is skipped on every rank when the loss or the gradients are not finite on any.
         """
-        self.optimizer.zero_grad(set_to_none=True)
-        total, terms, visuals, depths = self.compute_loss(batch)
-        if not all_finite(total, self.dist):
-            return False, total, terms, visuals, depths
-        self.scaler.scale(total).backward()
-        self.scaler.unscale_(self.optimizer)
-        clip = self.tcfg["grad_clip"]
-        params = [p for p in self.model.parameters() if p.grad is not None]
-        norm = torch.nn.utils.clip_grad_norm_(params, clip if clip else float("inf"))
-        if self.scaler.is_enabled():
-            # GradScaler skips steps with inf/nan gradients itself and lowers the scale.
-            self.scaler.step(self.optimizer)
-            self.scaler.update()
-            return True, total, terms, visuals, depths
-        if not all_finite(norm, self.dist):
-            self.optimizer.zero_grad(set_to_none=True)
-            return False, total, terms, visuals, depths
-        self.optimizer.step()
-        return True, total, terms, visuals, depths
+        return self.step_fn(batch)
 
     # -- the loop --------------------------------------------------------------------------
-
-    def _plan_from_budget(self, minutes: float, seconds_per_step: float) -> int:
-        """Total steps that fit in the rest of a ``minutes`` budget at the measured speed."""
-        budget = minutes * 60.0 - (time.perf_counter() - self._start_time)
-        return self.step + max(1, int(budget / seconds_per_step))
 
     def run(self, steps: int | None = None, minutes: float | None = None) -> dict:
         """Train until ``steps`` total steps, or for ``minutes`` of wall clock, or ``train.epochs``.
 
-        Returns a summary dict (steps, epochs, seconds, samples/s, last validation).
+        Returns a summary dict (steps, epochs, seconds, samples/s, compile time, last validation).
         """
         steps = steps if steps is not None else self.tcfg["steps"]
         minutes = minutes if minutes is not None else self.tcfg["minutes"]
         self._start_time = time.perf_counter()
-        if self.dist.is_main:
-            self.out_dir.mkdir(parents=True, exist_ok=True)
-            (self.out_dir / "config.json").write_text(json.dumps(self.config, indent=2) + "\n")
-            self.writer = _open_writer(self.out_dir / "tensorboard")
+        self._open_run_folder()
+        self._plan_length(steps, minutes)
+        if should_compile(self.tcfg["compile"], self.total_steps, minutes):
+            self._build_step(compile=True)
+        budget = BudgetPlan(minutes, self._start_time, self.tcfg["lr_halvings_every"]) if minutes is not None else None
+        replan = budget is not None and self.total_steps is None
+        bar = Progress(self.total_steps, "train", unit="step", enabled=self.show_progress)
+        bar.n = self.step
+        samples, stop = 0, None
+        signals = StopSignals().install()  # a signal is acted on between steps only
+        try:
+            for batch in self._batches():
+                stop = signals.agreed(self.dist)  # every rank stops after the same step
+                if stop:
+                    break
+                t0 = time.perf_counter()
+                batch = self._to_device(batch)
+                applied, total, terms, visuals, depths = self.train_step(batch)
+                self.epoch_step += 1
+                if not self._count_step(applied, total):
+                    continue
+                samples += self.tcfg["batch_size"] * self.dist.world_size
+                if replan:
+                    self.total_steps = budget.observe(self.step, self.total_steps)
+                    bar.total = self.total_steps
+                bar.update(1, loss=float(total.detach()), lr=self.optimizer.param_groups[0]["lr"])
+                self._log(total, terms, visuals, depths, batch, time.perf_counter() - t0)
+                self._checkpoint_and_validate()
+                if (self.total_steps is not None and self.step >= self.total_steps) or (budget and budget.over()):
+                    break
+            if not stop and self.val_sequences and (not self.last_val or self.last_val.get("step") != self.step):
+                self.validate()
+            self.save()
+        finally:
+            signals.restore()
+            bar.close()
+            if self.writer is not None:
+                self.writer.close()
+            barrier(self.dist)
+        if stop:
+            raise interrupted(stop, self.step, self.total_steps, self.ckpt_path, self.out_dir, self.dist)
+        return self._summary(samples)
+
+    def _open_run_folder(self) -> None:
+        """Rank 0: clear an overwritten run, write ``config.json``, open TensorBoard."""
+        if not self.dist.is_main:
+            return
+        if self.overwrite and self.payload is None:
+            clear_run_folder(self.out_dir)  # --overwrite: no file of the old run survives
+            self.overwrite = False
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        (self.out_dir / "config.json").write_text(json.dumps(self.config, indent=2) + "\n")
+        self.writer = _open_writer(self.out_dir / "tensorboard")
+
+    def _plan_length(self, steps: int | None, minutes: float | None) -> None:
+        """Set the schedule's length: ``steps``, else ``train.epochs``; a time budget plans it later."""
         if steps is not None:
             self.total_steps = int(steps)  # also extends (or shortens) a resumed run's schedule
         elif self.total_steps is None and minutes is None:
             self.total_steps = int(self.tcfg["epochs"]) * self.steps_per_epoch
         # Otherwise: a resumed run keeps its planned total; a fresh run with a time budget plans
         # its total from the measured speed of its first steps (the LR schedule needs a length).
-        deadline = self._start_time + minutes * 60.0 if minutes is not None else None
-        planning = self.total_steps is None and minutes is not None
-        bar = Progress(self.total_steps, "train", unit="step", enabled=self.show_progress)
-        bar.n = self.step
-        samples, measured_steps = 0, 0
-        t_measure, n_measure = None, 0  # start of the current speed window (time, measured steps)
-        try:
-            while self.total_steps is None or self.step < self.total_steps:
-                self.dataset.set_epoch(self.epoch)
-                self.sampler.set_epoch(self.epoch)
-                self.sampler.set_start_index(self.epoch_step * self.tcfg["batch_size"])
-                for batch in self.loader:
-                    t0 = time.perf_counter()
-                    batch = self._to_device(batch)
-                    applied, total, terms, visuals, depths = self.train_step(batch)
-                    self.epoch_step += 1
-                    if applied:
-                        self.step += 1
-                        self.bad_steps = 0
-                        self.scheduler.step()
-                    else:
-                        self._bad_step(total)
-                        continue
-                    samples += self.tcfg["batch_size"] * self.dist.world_size
-                    measured_steps += 1
-                    if measured_steps == 2:
-                        t_measure, n_measure = time.perf_counter(), 2  # skip the first (warm-up) steps
-                    if planning and measured_steps in REPLAN_AT:
-                        # The LR schedule needs a length from the first steps, but those are the
-                        # slowest (allocator and thread warm-up): planned from steps 3-6 only, a
-                        # 58-minute budget ended after 42. Re-plan from the speed since the last
-                        # plan while the LR is still at its first value, so the schedule stays
-                        # the paper's.
-                        now = time.perf_counter()
-                        per_step = (now - t_measure) / (measured_steps - n_measure)
-                        t_measure, n_measure = now, measured_steps
-                        planned = self._plan_from_budget(minutes, per_step)
-                        if self.total_steps is None or self.step < planned * self.tcfg["lr_halvings_every"]:
-                            self.total_steps = planned
-                            bar.total = self.total_steps
-                    bar.update(1, loss=float(total.detach()), lr=self.optimizer.param_groups[0]["lr"])
-                    self._log(total, terms, visuals, depths, batch, time.perf_counter() - t0)
-                    if self.step % self.tcfg["checkpoint_every"] == 0:
-                        self.save()
-                    if self.val_sequences and self.tcfg["val_every"] and self.step % self.tcfg["val_every"] == 0:
-                        self.validate()
-                    out_of_time = deadline is not None and time.perf_counter() >= deadline
-                    if (self.total_steps is not None and self.step >= self.total_steps) or out_of_time:
-                        break
-                else:
-                    self.epoch += 1
-                    self.epoch_step = 0
-                    continue
-                if deadline is not None and time.perf_counter() >= deadline:
-                    break
-            if self.val_sequences and (not self.last_val or self.last_val.get("step") != self.step):
-                self.validate()
+
+    def _batches(self):
+        """Batches from the current position on, epoch after epoch (exact resume mid-epoch).
+
+        The caller counts ``epoch_step``; the epoch advances only when one was used up, so a run
+        that stops at the last batch of an epoch resumes at the next one.
+        """
+        while True:
+            self.dataset.set_epoch(self.epoch)
+            self.sampler.set_epoch(self.epoch)
+            self.sampler.set_start_index(self.epoch_step * self.tcfg["batch_size"])
+            yield from self.loader
+            self.epoch += 1
+            self.epoch_step = 0
+
+    def _count_step(self, applied: bool, total: torch.Tensor) -> bool:
+        """Advance the step and the LR schedule after an applied step; count a skipped one."""
+        if not applied:
+            self._bad_step(total)
+            return False
+        self.step += 1
+        self.bad_steps = 0
+        self.scheduler.step()
+        return True
+
+    def _checkpoint_and_validate(self) -> None:
+        if self.step % self.tcfg["checkpoint_every"] == 0:
             self.save()
-        finally:
-            bar.close()
-            if self.writer is not None:
-                self.writer.close()
-            barrier(self.dist)
+        if self.val_sequences and self.tcfg["val_every"] and self.step % self.tcfg["val_every"] == 0:
+            self.validate()
+
+    def _summary(self, samples: int) -> dict:
         seconds = time.perf_counter() - self._start_time
         summary = {
             "step": self.step,
@@ -373,6 +425,8 @@ class Trainer:
             "epoch": self.epoch,
             "seconds": seconds,
             "samples_per_s": samples / seconds if seconds > 0 else 0.0,
+            "compiled": self.step_fn.compiled,
+            "compile_seconds": self.step_fn.compile_seconds,
             "val": self.last_val,
             "checkpoint": str(self.ckpt_path),
         }
@@ -427,6 +481,7 @@ class Trainer:
             metrics = validate_sequences(
                 self.model.depth_net, self.model.pose_net, self.root, self.val_sequences, self.train_camera,
                 tuple(self.config["data"]["cameras"]), self.dist.device, self.tcfg["val_frames"],
+                pose_frames=self.tcfg["val_pose_frames"], cache=self._val_cache,
             )
         finally:
             self.model.train()
@@ -446,9 +501,23 @@ def _open_writer(path: Path):
     return SummaryWriter(str(path))
 
 
-def train(config: dict, out_dir, resume: bool = False, steps=None, minutes=None, device=None, progress=True) -> dict:
-    """Build a :class:`Trainer`, run it, and leave the process group."""
-    trainer = Trainer(config, out_dir, resume=resume, device=device, progress=progress)
+def finetune_config(checkpoint, config_file=None, overrides=(), data_root=None) -> dict:
+    """The config of a fine-tuning run (the paper's last stage): ``checkpoint``'s stored config with
+    ``config_file`` and ``overrides`` on top, and ``train.init_from`` set to the checkpoint, whose
+    networks then start the run (with a fresh optimizer and schedule). ``data_root``: the dataset,
+    if not the checkpoint's own."""
+    base = complete_config(load_checkpoint(checkpoint)["config"])
+    extra = [f"train.init_from={json.dumps(str(Path(checkpoint).resolve()))}"]
+    if data_root is not None:
+        extra.append(f"data.root={json.dumps(str(Path(data_root).resolve()))}")
+    return resolve_config(None, config_file, [*overrides, *extra], base=base)
+
+
+def train(config: dict, out_dir, resume: bool = False, steps=None, minutes=None, device=None, progress=True,
+          overwrite: bool = False, data_root=None) -> dict:
+    """Build a :class:`Trainer`, run it, and leave the process group (arguments: see :class:`Trainer`)."""
+    trainer = Trainer(config, out_dir, resume=resume, device=device, progress=progress, overwrite=overwrite,
+                      data_root=data_root)
     try:
         return trainer.run(steps=steps, minutes=minutes)
     finally:

@@ -1,4 +1,10 @@
-"""Validation on held-out sequences during training. GT is read here for reporting only."""
+"""Validation on held-out sequences during training. GT is read here for reporting only.
+
+Depth is scored on the first ``depth_frames`` frames of each sequence (it is the expensive
+part); the pose network runs over ``pose_frames`` frames (default: all), because what a user
+sees is the trajectory: a network can have the right frame-to-frame scale and still turn the
+wrong way at every corner, which only the chained trajectory and its turns show.
+"""
 
 from __future__ import annotations
 
@@ -6,9 +12,11 @@ import numpy as np
 import torch
 
 from undeepvo.data.kitti import KittiSequence
-from undeepvo.evaluation.depth import evaluate_depth_arrays, resize_bilinear
+from undeepvo.evaluation.depth import evaluate_depth_predictions
+from undeepvo.evaluation.odometry import evaluate_odometry, rotation_angle
+from undeepvo.evaluation.turns import turn_summary
 from undeepvo.geometry.camera import Camera
-from undeepvo.inference.engine import InferenceEngine, images_to_tensor
+from undeepvo.inference.engine import InferenceEngine, chain_poses, images_to_tensor
 
 
 def pose_ratio_metrics(gt_rel: np.ndarray, pred_rel: np.ndarray, min_motion_m: float = 0.2) -> dict:
@@ -27,45 +35,88 @@ def pose_ratio_metrics(gt_rel: np.ndarray, pred_rel: np.ndarray, min_motion_m: f
     moving = t_gt >= min_motion_m
     ratio = float(np.median(t_pred[moving] / t_gt[moving])) if moving.any() else float("nan")
     R_err = np.einsum("nji,njk->nik", gt_rel[:, :3, :3], pred_rel[:, :3, :3])
-    cos = np.clip((np.trace(R_err, axis1=1, axis2=2) - 1) / 2, -1, 1)
     return {
         "trans_ratio_median": ratio,
         "trans_err_m": float(np.mean(np.linalg.norm(gt_rel[:, :3, 3] - pred_rel[:, :3, 3], axis=1))),
-        "rot_err_deg": float(np.degrees(np.arccos(cos)).mean()),
+        "rot_err_deg": float(np.degrees(rotation_angle(R_err)).mean()),
     }
 
 
-def validate_sequences(depth_net, pose_net, root, sequences, train_camera: Camera, cameras, device, max_frames: int = 0, batch: int = 8) -> dict:
-    """Depth metrics (no scale alignment) and frame-to-frame pose accuracy on held-out sequences.
+def trajectory_metrics(gt: dict, est: dict) -> dict:
+    """Flat scalars of the trajectory evaluation for logging, from ``name -> (N, 4, 4)`` dicts.
 
-    Returns a flat dict: ``abs_rel``, ``sq_rel``, ``rmse``, ``rmse_log``, ``a1``..``a3``,
-    ``trans_ratio_median``, ``trans_err_m``, ``rot_err_deg``, ``frames``.
+    ``t_rel`` (%) and ``r_rel`` (deg/100 m) are the devkit's, pooled (NaN when every sequence is
+    shorter than 100 m); ``turns`` counts GT turns of at least 20 deg, ``turn_sign_ok`` is the
+    share of them the estimate takes the right way, ``turn_size_err_pct`` the mean size error;
+    ``speed_ratio/<bin>`` the translation ratio per GT speed bin.
+    """
+    result = evaluate_odometry(gt, est)
+    pooled = result["pooled"]
+    rows = [row for name in result["sequences"] for row in result["sequences"][name]["turns"]]
+    summary = turn_summary(rows)
+    out = {
+        "t_rel": pooled["t_rel"],
+        "r_rel": pooled["r_rel"],
+        "ate_sim3_m": pooled["ate"]["sim3"]["rmse"],
+        "turns": summary["turns"],
+        "turn_sign_ok": summary["sign_correct"] / summary["turns"] if summary["turns"] else float("nan"),
+        "turn_size_err_pct": summary["mean_abs_size_error_pct"],
+    }
+    fit = pooled["motion_fit"]
+    out.update({"yaw_gain": fit["yaw_gain"], "yaw_bias_deg_per_100m": fit["yaw_bias_deg_per_100m"], "step_gain": fit["step_gain"]})
+    for row in pooled["speed_bins"]:
+        key = "speed_mean_m/stopped" if row["lo_m"] == 0 else f"speed_ratio/{row['bin']}"
+        out[key] = row["est_mean_m"] if row["lo_m"] == 0 else row["ratio"]
+    return out
+
+
+def _load_frames(seq: KittiSequence, count: int, size, cache: dict | None) -> torch.Tensor:
+    key = (str(seq.path), count, tuple(size))
+    if cache is not None and key in cache:
+        return cache[key]
+    images = images_to_tensor([seq.read_left(i) for i in range(count)], size)
+    if cache is not None:
+        cache[key] = images
+    return images
+
+
+def validate_sequences(depth_net, pose_net, root, sequences, train_camera: Camera, cameras, device, max_frames: int = 0,
+                       batch: int = 8, pose_frames: int = 0, cache: dict | None = None) -> dict:
+    """Depth metrics (no scale alignment) and pose accuracy on held-out sequences.
+
+    Args:
+        max_frames: frames per sequence whose depth is scored (0: all).
+        pose_frames: frames per sequence the trajectory is estimated over (0: all).
+        cache: a dict that keeps the resized frames between calls (validation runs many times).
+
+    Returns a flat dict: ``abs_rel``, ``sq_rel``, ``rmse``, ``rmse_log``, ``a1``..``a3`` (depth);
+    ``trans_ratio_median``, ``trans_err_m``, ``rot_err_deg`` (frame to frame); the keys of
+    :func:`trajectory_metrics`; ``frames``.
     """
     engine = InferenceEngine(depth_net, pose_net, train_camera, device)
-    gt_depths, pred_depths, gt_rel, pred_rel, frames = [], [], [], [], 0
+    gt_depths, pred_depths, gt_rel, pred_rel = [], [], [], []
+    gt_traj, est_traj, frames = {}, {}, 0
     for name in sequences:
         seq = KittiSequence(root, name, cameras=cameras, require_right=False)
-        n = len(seq) if not max_frames else min(len(seq), max_frames)
-        images = images_to_tensor([seq.read_left(i) for i in range(n)], engine.size)
-        frames += n
+        n_depth = len(seq) if not max_frames else min(len(seq), max_frames)
+        n_pose = len(seq) if not pose_frames else min(len(seq), pose_frames)
+        images = _load_frames(seq, max(n_depth, n_pose), engine.size, cache)
+        frames += n_depth
         camera = seq.camera
-        for start in range(0, n, batch):
-            chunk = images[start : start + batch]
-            depth = engine.depth(chunk, camera).cpu().numpy()[:, 0]
-            if seq.has_depth():
-                for j, d in enumerate(depth):
-                    gt = seq.read_depth(start + j)
-                    gt_depths.append(gt)
-                    pred_depths.append(resize_bilinear(d, *gt.shape))
+        if seq.has_depth():
+            pred_depths.extend(engine.sequence_depths(images[:n_depth], camera, batch))
+            gt_depths.extend(seq.read_depth(i) for i in range(n_depth))
         poses = seq.poses_left()
-        if poses is not None and n > 1:
-            for start in range(0, n - 1, batch):
-                stop = min(start + batch, n - 1)
-                pred_rel.append(engine.relative_poses(images[start:stop], images[start + 1 : stop + 1], camera))
-            gt_rel.append(np.linalg.inv(poses[: n - 1]) @ poses[1:n])
+        if poses is not None and n_pose > 1:
+            rel = engine.sequence_relative_poses(images[:n_pose], camera, batch)
+            pred_rel.append(rel)
+            gt_rel.append(np.linalg.inv(poses[: n_pose - 1]) @ poses[1:n_pose])
+            gt_traj[name] = np.linalg.inv(poses[0]) @ poses[:n_pose]
+            est_traj[name] = chain_poses(rel)
     out: dict = {"frames": frames}
     if gt_depths:
-        out.update(evaluate_depth_arrays(gt_depths, pred_depths)["metrics"])
+        out.update(evaluate_depth_predictions(gt_depths, pred_depths)["metrics"])
     if gt_rel:
         out.update(pose_ratio_metrics(np.concatenate(gt_rel), np.concatenate(pred_rel)))
+        out.update(trajectory_metrics(gt_traj, est_traj))
     return out

@@ -1,0 +1,128 @@
+"""One optimisation step of UnDeepVO, eager or compiled: the trainer and the training bench share it.
+
+The fast path compiles the whole loss with ``torch.compile`` (inductor). On a 2-core CPU the loss
+is hundreds of small element-wise, SSIM and sampling ops that each read and write whole images;
+fused, it costs a fraction, and what is optimised does not change (the compiled loss matches eager
+to float32 rounding, see ``tests/test_step.py``). The networks stay eager: they are convolutions
+that oneDNN already runs well, compiling them doubled the compile time, and with the
+mirror-equivariant pose network inductor's backward failed a stride check (torch 2.13).
+
+Compilation happens at the first call and takes minutes on 2 cores (less with inductor's on-disk
+cache from an earlier run). When it fails (no C++ compiler, an unsupported backend), the step
+warns once and runs eagerly: a missing compiler never stops training.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+
+import torch
+
+from undeepvo.models.undeepvo import IMAGE_KEYS
+from undeepvo.training.distributed import DistInfo, all_finite
+from undeepvo.utils.precision import autocast_context
+
+COMPILE_CHOICES = ("auto", True, False)
+# "auto" compiles runs of at least this many steps (or budgets of at least this many minutes):
+# below that, the minutes of compilation are not won back. Measured on 2 idle cores, cpu preset
+# (undeepvo bench): eager 5.95, compiled 7.33 samples/s (0.126 s saved a step at batch 4) after
+# 176 s of compiling (265 s inside a training run): even after ~1,400-2,100 steps, or ~24 minutes.
+AUTO_COMPILE_MIN_STEPS = 3000
+AUTO_COMPILE_MIN_MINUTES = 30.0
+
+
+def should_compile(setting, total_steps: int | None, minutes: float | None) -> bool:
+    """Resolve ``train.compile`` ("auto", true or false) for a run of this length."""
+    if setting not in COMPILE_CHOICES:
+        raise ValueError(f"train.compile must be auto, true or false, got {setting!r}")
+    if setting != "auto":
+        return bool(setting)
+    if minutes is not None:
+        return minutes >= AUTO_COMPILE_MIN_MINUTES
+    return total_steps is not None and total_steps >= AUTO_COMPILE_MIN_STEPS
+
+
+class TrainStep:
+    """Forward both networks, the full UnDeepVO loss, backward, clip, optimizer step.
+
+    Args:
+        network: the module to call on a batch (the model, or its DDP wrapper).
+        parameters_of: the unwrapped model, whose parameters are clipped.
+        loss_fn: an :class:`~undeepvo.losses.undeepvo.UnDeepVOLoss`.
+        optimizer, scaler: the optimizer and a ``torch.amp.GradScaler`` (enabled for fp16 only).
+        precision: "fp32", "bf16" or "fp16" (autocast of the networks; the loss is always fp32).
+        dist: process-group info (every rank must agree on skipping a non-finite step).
+        grad_clip: max global gradient norm, or None.
+        compile: compile the loss (see the module docstring).
+
+    Call it with a batch of ``(B, 3, H, W)`` images under :data:`IMAGE_KEYS` plus ``K`` ``(B, 3, 3)``
+    and ``baseline`` ``(B,)``; it returns ``(applied, total, terms, visuals, depths)``.
+    """
+
+    def __init__(self, network, parameters_of, loss_fn, optimizer, scaler, *, precision: str, dist: DistInfo,
+                 grad_clip: float | None, compile: bool = False):
+        self.network, self.loss_fn = network, loss_fn
+        self.model = parameters_of
+        self.optimizer, self.scaler = optimizer, scaler
+        self.precision, self.dist, self.grad_clip = precision, dist, grad_clip
+        self.compiled = bool(compile)
+        self.compile_seconds: float | None = None  # duration of the first (compiling) call
+        # dynamic=False: one graph per image size. A second size in one process (the bench times both
+        # presets) otherwise turns on automatic dynamic shapes, which inductor failed on (torch 2.13).
+        self._loss = torch.compile(loss_fn, dynamic=False) if self.compiled else loss_fn
+
+    def compute_loss(self, batch: dict):
+        """``(total, terms, visuals, depths)`` for ``batch``, with gradients."""
+        with autocast_context(self.precision, self.dist.device.type):
+            depths, poses = self.network(batch)
+        images = {k: batch[k] for k in IMAGE_KEYS}
+        total, terms, visuals = self._loss(images, depths, poses, batch["K"], batch["baseline"])
+        return total, terms, visuals, depths
+
+    def _first_compiled_loss(self, batch: dict):
+        """The first compiled call, which compiles; falls back to eager (warning once) if that fails."""
+        start = time.perf_counter()
+        try:
+            result = self.compute_loss(batch)
+            self.scaler.scale(result[0]).backward()  # the backward graph is compiled here too
+        except Exception as exc:  # noqa: BLE001 - any compiler failure means: run eagerly
+            warnings.warn(
+                f"torch.compile failed ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}); "
+                "training continues eagerly (set train.compile=false to skip the attempt)",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+            self.compiled = False
+            self._loss = self.loss_fn
+            self.optimizer.zero_grad(set_to_none=True)
+            result = self.compute_loss(batch)
+            self.scaler.scale(result[0]).backward()
+        self.compile_seconds = time.perf_counter() - start
+        return result
+
+    def __call__(self, batch: dict):
+        self.optimizer.zero_grad(set_to_none=True)
+        if self.compiled and self.compile_seconds is None:
+            total, terms, visuals, depths = self._first_compiled_loss(batch)
+            backward_done = True
+        else:
+            total, terms, visuals, depths = self.compute_loss(batch)
+            backward_done = False
+        if not all_finite(total, self.dist):
+            return False, total, terms, visuals, depths
+        if not backward_done:
+            self.scaler.scale(total).backward()
+        self.scaler.unscale_(self.optimizer)
+        params = [p for p in self.model.parameters() if p.grad is not None]
+        norm = torch.nn.utils.clip_grad_norm_(params, self.grad_clip if self.grad_clip else float("inf"))
+        if self.scaler.is_enabled():
+            # GradScaler skips steps with inf/nan gradients itself and lowers the scale.
+            self.scaler.step(self.optimizer)
+            self.scaler.update()
+            return True, total, terms, visuals, depths
+        if not all_finite(norm, self.dist):
+            self.optimizer.zero_grad(set_to_none=True)
+            return False, total, terms, visuals, depths
+        self.optimizer.step()
+        return True, total, terms, visuals, depths

@@ -1,0 +1,82 @@
+"""The fast (compiled) training step optimises the same loss as the eager one."""
+
+from __future__ import annotations
+
+import copy
+import warnings
+
+import pytest
+import torch
+
+from undeepvo.bench import random_training_batch
+from undeepvo.config import resolve_config
+from undeepvo.losses.undeepvo import TERMS, UnDeepVOLoss
+from undeepvo.models.undeepvo import UnDeepVO
+from undeepvo.training.distributed import DistInfo
+from undeepvo.training.step import TrainStep, should_compile
+
+CPU = DistInfo(rank=0, world_size=1, local_rank=0, device=torch.device("cpu"))
+
+
+def _step(config, compile: bool, model=None):
+    torch.manual_seed(0)
+    model = model if model is not None else UnDeepVO(config).train()
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    scaler = torch.amp.GradScaler("cpu", enabled=False)
+    step = TrainStep(model, model, UnDeepVOLoss(config["loss"]), optimizer, scaler, precision="fp32", dist=CPU,
+                     grad_clip=None, compile=compile)
+    return model, step
+
+
+def _relative(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float((a - b).norm() / b.norm().clamp(min=1e-12))
+
+
+@pytest.mark.slow
+def test_compiled_step_matches_eager_loss_terms_and_gradients():
+    config = resolve_config("cpu", overrides=["data.size=[64, 32]", "train.batch_size=2"])
+    batch = random_training_batch(config)
+    eager_model, eager = _step(config, compile=False)
+    fast_model, fast = _step(config, compile=True, model=copy.deepcopy(eager_model))
+    total_e, terms_e, _, _ = eager.compute_loss(batch)
+    total_e.backward()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # a fallback to eager would make the test vacuous
+        total_f, terms_f, _, _ = fast._first_compiled_loss(batch)
+    assert fast.compiled, "torch.compile fell back to eager"
+    assert abs(float(total_f) - float(total_e)) <= 1e-4 * abs(float(total_e))
+    for name in TERMS:
+        assert abs(float(terms_f[name]) - float(terms_e[name])) <= 1e-4 * abs(float(terms_e[name])) + 1e-9, name
+    checked = 0
+    for (name, p_e), p_f in zip(eager_model.named_parameters(), fast_model.parameters()):
+        if p_e.grad is None or p_e.grad.norm() == 0:
+            continue
+        assert _relative(p_f.grad, p_e.grad) <= 1e-4, name
+        checked += 1
+    assert checked > 20
+
+
+def test_compile_failure_falls_back_to_eager_with_one_warning(monkeypatch):
+    config = resolve_config("cpu", overrides=["data.size=[64, 32]", "train.batch_size=2"])
+    batch = random_training_batch(config)
+    model, step = _step(config, compile=True)
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("no C++ compiler found")
+
+    step._loss = broken  # what a failing inductor backend looks like at the first call
+    with pytest.warns(RuntimeWarning, match="training continues eagerly"):
+        applied, total, *_ = step(batch)
+    assert applied and torch.isfinite(total)
+    assert not step.compiled and step.compile_seconds is not None
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert step(batch)[0]  # later steps are plain eager steps, with no further warning
+
+
+def test_auto_compile_only_for_runs_long_enough_to_win_it_back():
+    assert should_compile("auto", 5000, None) and should_compile("auto", None, 60.0)
+    assert not should_compile("auto", 50, None) and not should_compile("auto", None, 2.0)
+    assert should_compile(True, 10, None) and not should_compile(False, 10_000, None)
+    with pytest.raises(ValueError, match="train.compile"):
+        should_compile("yes", 10, None)
