@@ -298,7 +298,11 @@ def export_checkpoint(checkpoint, out_dir, fmt: str, opset: int | None = None, v
     """
     from undeepvo.inference.engine import InferenceEngine
 
-    engine = InferenceEngine.from_checkpoint(checkpoint)
+    return export_engine(InferenceEngine.from_checkpoint(checkpoint), checkpoint, out_dir, fmt, opset, verify)
+
+
+def export_engine(engine, checkpoint, out_dir, fmt: str, opset: int | None = None, verify: bool = True) -> dict:
+    """:func:`export_checkpoint` of an already loaded engine (``checkpoint``: where it came from)."""
     source = {"checkpoint": str(checkpoint), "step": engine.checkpoint_step, "width": engine.config["model"]["width"]}
     path = export_networks(engine.depth_net, engine.pose_net, out_dir, fmt, engine.train_camera, opset, source)
     manifest = json.loads(path.read_text())

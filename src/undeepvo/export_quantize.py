@@ -294,11 +294,11 @@ def export_fast_checkpoint(checkpoint, out_dir, opset: int | None = None, verify
     path (:func:`export_fast_path`): ``calibration`` is the sequence folder, image folder or video
     whose frames calibrate the int8 ranges (None: a short synthetic drive), ``accuracy_sequence`` a
     held-out sequence with ground truth to score the fast path against fp32 on. Returns the manifest."""
-    from undeepvo.export import export_checkpoint
+    from undeepvo.export import export_engine
     from undeepvo.inference.engine import InferenceEngine
 
-    export_checkpoint(checkpoint, out_dir, "onnx", opset, verify)
-    engine = InferenceEngine.from_checkpoint(checkpoint)
+    engine = InferenceEngine.from_checkpoint(checkpoint)  # loaded once, for both exports
+    export_engine(engine, checkpoint, out_dir, "onnx", opset, verify)
     return export_fast_path(engine, out_dir, opset, calibration, calibration_frames, verify, accuracy_sequence)
 
 

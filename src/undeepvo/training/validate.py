@@ -80,6 +80,17 @@ def _load_frames(seq: KittiSequence, count: int, size, cache: dict | None) -> to
     return images
 
 
+def _load_gt_depths(seq: KittiSequence, count: int, cache: dict | None) -> list[np.ndarray]:
+    """GT depth of the first ``count`` frames, read from disk once per run (validation repeats)."""
+    key = ("gt_depth", str(seq.path), count)
+    if cache is not None and key in cache:
+        return cache[key]
+    depths = [seq.read_depth(i) for i in range(count)]
+    if cache is not None:
+        cache[key] = depths
+    return depths
+
+
 def validate_sequences(depth_net, pose_net, root, sequences, train_camera: Camera, cameras, device, max_frames: int = 0,
                        batch: int = 8, pose_frames: int = 0, cache: dict | None = None) -> dict:
     """Depth metrics (no scale alignment) and pose accuracy on held-out sequences.
@@ -87,7 +98,7 @@ def validate_sequences(depth_net, pose_net, root, sequences, train_camera: Camer
     Args:
         max_frames: frames per sequence whose depth is scored (0: all).
         pose_frames: frames per sequence the trajectory is estimated over (0: all).
-        cache: a dict that keeps the resized frames between calls (validation runs many times).
+        cache: a dict that keeps the resized frames and the GT depth between calls (validation runs many times).
 
     Returns a flat dict: ``abs_rel``, ``sq_rel``, ``rmse``, ``rmse_log``, ``a1``..``a3`` (depth);
     ``trans_ratio_median``, ``trans_err_m``, ``rot_err_deg`` (frame to frame); the keys of
@@ -105,7 +116,7 @@ def validate_sequences(depth_net, pose_net, root, sequences, train_camera: Camer
         camera = seq.camera
         if seq.has_depth():
             pred_depths.extend(engine.sequence_depths(images[:n_depth], camera, batch))
-            gt_depths.extend(seq.read_depth(i) for i in range(n_depth))
+            gt_depths.extend(_load_gt_depths(seq, n_depth, cache))
         poses = seq.poses_left()
         if poses is not None and n_pose > 1:
             rel = engine.sequence_relative_poses(images[:n_pose], camera, batch)
