@@ -70,6 +70,8 @@ def main(argv=None) -> int:
     parser.add_argument("--test-frames", type=int, default=1000)
     parser.add_argument("--data", help="use this dataset instead of synthesising ACC/data")
     parser.add_argument("--run", help="score this existing run instead of training")
+    parser.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
+                        help="also score the poses refined at test time (undeepvo infer --refine); default on")
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -99,13 +101,25 @@ def main(argv=None) -> int:
     run(["eval", "odom", "--gt", str(data / "poses"), "--est", str(est), "--align", "none",
          "--json", str(out / "odom.json"), "--plots", str(out / "plots")], log)
     odom = json.loads((out / "odom.json").read_text())
-    report = summarise(odom, depth, args, log, run_dir)
+    report = summarise(odom, depth, args, log, run_dir, "pose network alone")
+    if args.refine:
+        est = out / "est_refined"
+        est.mkdir(exist_ok=True)
+        for seq in args.test:
+            infer_dir = out / "infer_refined" / seq
+            run(["infer", str(data / "sequences" / seq), "--checkpoint", str(run_dir / "checkpoints" / "last.pt"),
+                 "--out", str(infer_dir), "--refine", "--no-depth"], log)
+            (est / f"{seq}.txt").write_text((infer_dir / "poses.txt").read_text())
+        run(["eval", "odom", "--gt", str(data / "poses"), "--est", str(est), "--align", "none",
+             "--json", str(out / "odom_refined.json"), "--plots", str(out / "plots_refined")], log)
+        refined = json.loads((out / "odom_refined.json").read_text())
+        report += "\n" + summarise(refined, depth, args, log, run_dir, "refined at test time (infer --refine)")
     (out / "acceptance.md").write_text(report)
     print(report)
     return 0
 
 
-def summarise(odom: dict, depth: dict, args, log: list[str], run_dir: Path) -> str:
+def summarise(odom: dict, depth: dict, args, log: list[str], run_dir: Path, poses: str) -> str:
     from undeepvo.evaluation.report import format_speed_bins
     from undeepvo.evaluation.turns import format_turn_table
 
@@ -125,6 +139,8 @@ def summarise(odom: dict, depth: dict, args, log: list[str], run_dir: Path) -> s
     lines = [
         f"# Acceptance: run {args.run}" if args.run else
         f"# Acceptance: world seed {args.world_seed}, training seed {args.train_seed}, {args.minutes:g} min budget",
+        "",
+        f"Poses: {poses}.",
         "",
         f"Training: {summary.get('step')} steps in {summary.get('seconds', 0) / 60:.1f} min, "
         f"{summary.get('samples_per_s', 0):.2f} samples/s, compiled {summary.get('compiled')} "

@@ -130,5 +130,9 @@ def test_stages_train_on_the_demo_split_and_eval_the_files_the_report_reads():
     assert sets == ["train.seed=0", 'data.train_sequences=["00", "01", "02", "03"]', 'data.val_sequences=["09"]',
                     "train.batch_size=2"]
     assert shlex.split(train.command())[1:] == argv  # the printed command parses back to what ran
-    odom = next(s for s in opts.stages() if s.argv[:2] == ("eval", "odom"))
-    assert "demo_out/eval/odom_09.json" in odom.argv  # the file run_demo reads for the report
+    odom = [s.argv for s in opts.stages() if s.argv[:2] == ("eval", "odom")]
+    # The files run_demo reads for the report: refined poses, and the pose network's alone.
+    assert any("demo_out/eval/odom_09.json" in a and "demo_out/infer/09/poses.txt" in a for a in odom)
+    assert any("demo_out/eval/odom_09_network.json" in a and "demo_out/infer/09_network/poses.txt" in a for a in odom)
+    infer = {s.argv[s.argv.index("--out") + 1]: s.argv for s in opts.stages() if s.kind == "infer"}
+    assert "--refine" in infer["demo_out/infer/09"] and "--refine" not in infer["demo_out/infer/09_network"]

@@ -54,6 +54,9 @@ class DemoOptions:
     overrides: list = field(default_factory=list)
     progress: bool = True
     video: bool = True  # the held-out sequence as image | depth | top view (needs the [video] extra)
+    # Refine each pose photometrically on the predicted depth (undeepvo infer --refine). The
+    # pose network's own trajectory is scored too (infer/NN_network, eval/odom_NN_network.json).
+    refine: bool = True
 
     def paths(self) -> dict[str, Path]:
         out = Path(self.out)
@@ -78,9 +81,17 @@ class DemoOptions:
         checkpoint = f"{run}/checkpoints/last.pt"
         for s in self.test_sequences:
             video = ("--video", f"{infer}/{s}/video.mp4") if self.video else ()
+            refine = ("--refine",) if self.refine else ()
+            if self.refine:
+                stages += [
+                    Stage("infer", ("infer", f"{data}/sequences/{s}", "--checkpoint", checkpoint, "--out",
+                                    f"{infer}/{s}_network", "--no-depth", *quiet)),
+                    Stage("eval", ("eval", "odom", "--gt", f"{data}/poses/{s}.txt", "--est", f"{infer}/{s}_network/poses.txt",
+                                   "--json", f"{evaluation}/odom_{s}_network.json")),
+                ]
             stages += [
                 Stage("infer", ("infer", f"{data}/sequences/{s}", "--checkpoint", checkpoint, "--out", f"{infer}/{s}",
-                                *video, *quiet)),
+                                *refine, *video, *quiet)),
                 Stage("eval", ("eval", "odom", "--gt", f"{data}/poses/{s}.txt", "--est", f"{infer}/{s}/poses.txt",
                                "--json", f"{evaluation}/odom_{s}.json", "--plots", evaluation)),
                 Stage("eval", ("eval", "depth", "--gt", f"{data}/sequences/{s}/depth_2", "--pred", f"{infer}/{s}/depth",
@@ -110,7 +121,6 @@ def run_stage(stage: Stage) -> None:
 def run_demo(opts: DemoOptions) -> dict:
     """Run every stage; returns the summary dict that is also written to ``OUT/summary.json``."""
     from undeepvo.data.kitti import read_poses
-    from undeepvo.evaluation.turns import turn_summary
 
     p = opts.paths()
     out, data, run = p["out"], p["data"], p["run"]
@@ -147,12 +157,10 @@ def run_demo(opts: DemoOptions) -> dict:
         "options": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(opts).items()},
         "synth": synth_info,
         "train": _read_json(run / "summary.json"),
-        "odometry": {s: {k: odom[s]["sequences"][s][k] for k in ("t_rel", "r_rel", "segments", "path_length_m")}
-                     | {"ate_se3": odom[s]["sequences"][s]["ate"]["se3"]["rmse"],
-                        "ate_sim3": odom[s]["sequences"][s]["ate"]["sim3"]["rmse"],
-                        "sim3_scale": odom[s]["sequences"][s]["ate"]["sim3"]["scale"],
-                        "turns": turn_summary(turns[s])}
-                     for s in seqs},
+        "odometry": {s: _odometry_row(odom[s], s) for s in seqs},
+        "pose_refinement": opts.refine,
+        "odometry_network": {s: _odometry_row(_read_json(out / "eval" / f"odom_{s}_network.json"), s) for s in seqs}
+        if opts.refine else None,
         "depth": {s: depth[s]["metrics"] for s in seqs},
         "video": {s: infer[s]["video"] for s in seqs},
         "timings_s": timings,
@@ -167,6 +175,16 @@ def run_demo(opts: DemoOptions) -> dict:
     print("\n" + summary_table(summary))
     print(f"\nreport: {report}\n        {html_report} (self-contained: open it in a browser)")
     return summary
+
+
+def _odometry_row(odom: dict, s: str) -> dict:
+    """The summary's odometry entry of sequence ``s`` from an ``eval odom --json`` result."""
+    from undeepvo.evaluation.turns import turn_summary
+
+    seq = odom["sequences"][s]
+    return {k: seq[k] for k in ("t_rel", "r_rel", "segments", "path_length_m")} | {
+        "ate_se3": seq["ate"]["se3"]["rmse"], "ate_sim3": seq["ate"]["sim3"]["rmse"],
+        "sim3_scale": seq["ate"]["sim3"]["scale"], "turns": turn_summary(odom["turns"][s])}
 
 
 def _read_json(path: Path) -> dict:
@@ -220,6 +238,11 @@ def summary_table(summary: dict) -> str:
             f"{s:<6}{t_rel:>10.3f}{r_rel:>18.3f}{o['ate_se3']:>13.3f}{o['sim3_scale']:>12.4f}"
             f"{d['abs_rel']:>9.4f}{d['sq_rel']:>8.4f}{d['rmse']:>8.3f}{d['a1']:>8.4f}"
         )
+    for s, o in (summary.get("odometry_network") or {}).items():
+        t_rel, r_rel = (float("nan") if v is None else v for v in (o["t_rel"], o["r_rel"]))
+        lines.append(f"{s + '*':<6}{t_rel:>10.3f}{r_rel:>18.3f}{o['ate_se3']:>13.3f}{o['sim3_scale']:>12.4f}")
+    if summary.get("odometry_network"):
+        lines.append("(poses refined at test time on the predicted depth; *: the pose network alone)")
     lines.append("(depth: no scale alignment; t_rel/r_rel: KITTI devkit; sim3 scale = 1 means correct absolute scale)")
     return "\n".join(lines)
 

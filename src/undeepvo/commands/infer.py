@@ -19,6 +19,8 @@ trajectory so far (H.264, at the input's frame rate; the ``[video]`` extra).
 
 from __future__ import annotations
 
+import argparse
+
 from undeepvo.utils.precision import PRECISIONS
 
 def add_parser(subparsers) -> None:
@@ -48,6 +50,9 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--batch", type=int, default=8, help="frames per network call (default 8)")
     parser.add_argument("--device", choices=("cpu", "cuda"), help="default: cuda when available")
     parser.add_argument("--precision", choices=PRECISIONS, default="fp32", help="network arithmetic (default fp32; fp16 needs a CUDA GPU)")
+    parser.add_argument("--refine", action=argparse.BooleanOptionalAction, default=False,
+                        help="refine each pose by photometric alignment on the predicted depth (undeepvo.inference.refine): "
+                        "the pose network's estimate is the start; about 55 ms a frame on 2 CPU cores at 256x80")
     parser.add_argument("--no-depth", action="store_true", help="odometry only: write no depth maps")
     parser.add_argument("--depth-size", choices=("input", "network"), default="input",
                         help="size of the written depth maps: the input images' (default; what eval depth compares to GT) or the network's")
@@ -67,7 +72,7 @@ def run(args) -> int:
         args.source, args.checkpoint, args.out, args.intrinsics, calib=args.calib, camera_index=args.camera,
         batch=args.batch, device=args.device, precision=args.precision, depth=not args.no_depth,
         depth_size=args.depth_size, max_frames=args.max_frames, fps=args.fps, progress=not args.no_progress,
-        video=args.video,
+        video=args.video, refine=args.refine,
     )
     rate = summary["frames_per_s"]
     print(

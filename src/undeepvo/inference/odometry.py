@@ -43,6 +43,7 @@ from undeepvo.utils.paths import (
     staged_folder,
 )
 from undeepvo.inference.engine import Engine, InferenceEngine, chain_poses, images_to_tensor
+from undeepvo.inference.refine import RefinedEngine
 from undeepvo.inference.io import (
     ImageSource,
     camera_to_cam0,
@@ -57,7 +58,16 @@ METADATA_NAME = "infer.json"  # written last: a folder with it is a finished `un
 OUTPUT_NAMES = ("poses.txt", "poses_tum.txt", "trajectory.png", METADATA_NAME, "depth", "depth_png")
 
 
-def load_engine(engine_or_checkpoint, device=None, precision: str = "fp32") -> Engine:
+def load_engine(engine_or_checkpoint, device=None, precision: str = "fp32", refine: bool = False) -> Engine:
+    """:func:`_load_engine`, wrapped in :class:`~undeepvo.inference.refine.RefinedEngine` when
+    ``refine`` (test-time photometric pose refinement on the predicted depth)."""
+    engine = _load_engine(engine_or_checkpoint, device, precision)
+    if refine and not isinstance(engine, RefinedEngine):
+        engine = RefinedEngine(engine)
+    return engine
+
+
+def _load_engine(engine_or_checkpoint, device=None, precision: str = "fp32") -> Engine:
     """An :class:`~undeepvo.inference.engine.Engine` as given; the fast path of an ``undeepvo export
     --fast`` folder (:class:`~undeepvo.inference.fast.FastEngine`, CPU); or an
     :class:`InferenceEngine` loaded from a checkpoint path (checked, see
@@ -125,6 +135,8 @@ class Odometry:
             an ``undeepvo export --fast`` folder (the int8 fast path).
         camera: intrinsics of the frames that will be fed, at their own size.
         device, precision: used when loading a checkpoint (device None: cuda when available).
+        refine: refine each pose photometrically on the predicted depth
+            (:mod:`undeepvo.inference.refine`): more accurate, about 55 ms a frame on 2 CPU cores at 256x80.
 
     Example::
 
@@ -137,10 +149,10 @@ class Odometry:
             ...
     """
 
-    def __init__(self, engine_or_checkpoint, camera: Camera, device=None, precision: str = "fp32"):
+    def __init__(self, engine_or_checkpoint, camera: Camera, device=None, precision: str = "fp32", refine: bool = False):
         if not isinstance(camera, Camera):
             raise TypeError(f"camera must be a Camera, got {type(camera).__name__}")
-        self.engine = load_engine(engine_or_checkpoint, device, precision)
+        self.engine = load_engine(engine_or_checkpoint, device, precision, refine)
         self.camera = camera
         self.reset()
 
@@ -271,6 +283,7 @@ def run_sequence(
     plot: bool = True,
     progress: bool = True,
     video=None,
+    refine: bool = False,
 ) -> dict:
     """Odometry and depth over a whole sequence, written to ``out_dir``.
 
@@ -286,6 +299,7 @@ def run_sequence(
         max_frames: use only the first frames. fps: timestamps for TUM output (see :func:`frame_times`).
         video: an ``.mp4`` path, or None: also write image | depth | top view of the trajectory so far
             per frame, at the input's frame rate (:class:`undeepvo.inference.video.TrajectoryVideo`).
+        refine: refine each pose photometrically on the predicted depth (:mod:`undeepvo.inference.refine`).
 
     The outputs are written into a temporary folder beside ``out_dir`` that replaces it once
     complete (a failed or interrupted run leaves ``out_dir`` as it was, never a partial result);
@@ -313,7 +327,7 @@ def run_sequence(
     if video is not None and not video_inside:
         check_output_file(video, "--video", inputs=inputs, what="a video")
     options = dict(calib=calib, camera_index=camera_index, batch=batch, device=device, precision=precision, depth=depth,
-                   depth_size=depth_size, max_frames=max_frames, fps=fps, plot=plot, progress=progress)
+                   depth_size=depth_size, max_frames=max_frames, fps=fps, plot=plot, progress=progress, refine=refine)
     with staged_folder(final) as stage, ExitStack() as files:
         if video is None:
             staged_video = None
@@ -357,7 +371,7 @@ def _moved(path: str, moved: dict) -> str:
 def _run_into(source, checkpoint_or_engine, out_dir, camera=None, *, calib=None, camera_index: int = 2, batch: int = 8,
               device=None, precision: str = "fp32", depth: bool = True, depth_size: str = "input",
               max_frames: int | None = None, fps: float | None = None, plot: bool = True, progress: bool = True,
-              video=None) -> dict:
+              video=None, refine: bool = False) -> dict:
     """The work of :func:`run_sequence`, written into the empty folder ``out_dir``."""
     if batch < 1:
         raise ConfigError(f"--batch must be >= 1, got {batch}")
@@ -379,7 +393,7 @@ def _run_into(source, checkpoint_or_engine, out_dir, camera=None, *, calib=None,
 
         video_out = TrajectoryVideo(video, frame_rate(times), setup.T_cam0_camera,
                                     read_poses(gt_path)[:count] if gt_path is not None else None)
-    engine = load_engine(checkpoint_or_engine, device, precision)
+    engine = load_engine(checkpoint_or_engine, device, precision, refine)
     out = Path(out_dir)
     depth_dir, png_dir = out / "depth", out / "depth_png"
     if depth:
@@ -465,6 +479,7 @@ def _run_into(source, checkpoint_or_engine, out_dir, camera=None, *, calib=None,
         "depth_size": (list(source.size) if depth_size == "input" else list(engine.size)) if depth else None,
         "device": str(engine.device),
         "precision": engine.precision,
+        "pose_refinement": isinstance(engine, RefinedEngine),
         "batch": batch,
         "seconds": elapsed,
         "frames_per_s": count / elapsed if elapsed > 0 else None,

@@ -1,0 +1,260 @@
+"""Test-time pose refinement: direct photometric alignment of each frame pair on the predicted depth.
+
+The pose network regresses ``T_k_k1`` in one pass; like any regressor trained briefly, its outputs
+shrink towards the mean motion (small turns and fast steps come out too small). The depth network,
+trained on stereo, is metric. Refinement keeps the network's pose as the starting point and
+minimises the photometric error of frame ``k`` synthesised from frame ``k+1`` with the predicted
+depth of frame ``k`` (and, symmetrically, of ``k+1`` from ``k`` with the depth of ``k+1``) -- the
+warp of the training loss -- over the six pose parameters, by Gauss-Newton with
+Levenberg-Marquardt damping and Huber weights, coarse to fine. This is what
+direct VO front ends (DSO, D3VO) do with a depth prior; scale stays metric because depth is.
+
+Convention: pose vectors are ``(tx, ty, tz, rx, ry, rz)`` of ``T_k_k1`` (metres, radians; see
+:mod:`undeepvo.geometry.pose`); images ``(B, 3, H, W)`` in [0, 1]; depth ``(B, 1, H, W)`` metres;
+``K`` ``(B, 3, 3)`` at the images' size.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from undeepvo.geometry.camera import Camera, scale_intrinsics
+from undeepvo.geometry.pose import invert_se3, matrix_to_pose_vec, pose_vec_to_matrix
+from undeepvo.geometry.warp import backproject, project, transform_points
+from undeepvo.inference.engine import Engine
+
+
+@dataclass(frozen=True)
+class RefineSettings:
+    """How hard to refine.
+
+    Args:
+        levels: pyramid levels, coarsest first; level ``s`` works at ``1 / 2**s`` of the network size.
+            The coarse levels widen the basin (a 3 deg turn is ~8 px at 256x80, 1 px at level 3).
+        iterations: Gauss-Newton iterations per level.
+        huber: Huber threshold on the intensity residual (images in [0, 1]).
+        max_depth: pixels predicted farther than this (metres, e.g. sky) are left out: their
+            depth carries no translation and is the least reliable.
+    """
+
+    levels: tuple[int, ...] = (3, 2, 1, 0)
+    iterations: int = 6
+    huber: float = 0.04
+    max_depth: float = 60.0
+
+    def __post_init__(self):
+        if not self.levels or any(int(s) < 0 for s in self.levels):
+            raise ValueError(f"levels must be non-negative pyramid levels, got {self.levels}")
+        if self.iterations < 1:
+            raise ValueError(f"iterations must be >= 1, got {self.iterations}")
+
+
+def _gray(image: torch.Tensor) -> torch.Tensor:
+    return image.mean(1, keepdim=True)
+
+
+def _image_gradients(image: torch.Tensor) -> torch.Tensor:
+    """Central differences ``(B, 2, H, W)`` as ``(d/du, d/dv)`` (replicated at the border)."""
+    padded = F.pad(image, (1, 1, 1, 1), mode="replicate")
+    du = 0.5 * (padded[..., 1:-1, 2:] - padded[..., 1:-1, :-2])
+    dv = 0.5 * (padded[..., 2:, 1:-1] - padded[..., :-2, 1:-1])
+    return torch.cat([du, dv], 1)
+
+
+def _increment(xi: torch.Tensor) -> torch.Tensor:
+    """``(B, 4, 4)`` transform ``[R(w), v]`` of an update ``xi = (v, w)`` ``(B, 6)`` (Rodrigues for ``R``)."""
+    v, w = xi[:, :3], xi[:, 3:]
+    theta = w.norm(dim=1, keepdim=True).clamp(min=1e-12)
+    k = w / theta
+    zero = torch.zeros_like(k[:, 0])
+    Kx = torch.stack([zero, -k[:, 2], k[:, 1], k[:, 2], zero, -k[:, 0], -k[:, 1], k[:, 0], zero], 1).view(-1, 3, 3)
+    s, c = torch.sin(theta).view(-1, 1, 1), torch.cos(theta).view(-1, 1, 1)
+    eye = torch.eye(3, dtype=xi.dtype, device=xi.device).expand_as(Kx)
+    T = torch.eye(4, dtype=xi.dtype, device=xi.device).repeat(len(xi), 1, 1)
+    T[:, :3, :3] = eye + s * Kx + (1 - c) * (Kx @ Kx)
+    T[:, :3, 3] = v
+    return T
+
+
+def _level_inputs(image_k, image_k1, depth_k, K, level: int, max_depth: float):
+    """Points of frame k ``(B, 3, N)``, its grey values ``(B, 1, N)``, the source stack (grey and
+    its gradients) ``(B, 3, h, w)``, the usable-pixel mask ``(B, 1, N)`` and ``K`` at the level."""
+    H, W = image_k.shape[-2:]
+    if level:
+        h, w = max(1, H // 2**level), max(1, W // 2**level)
+        image_k = F.interpolate(image_k, size=(h, w), mode="area")
+        image_k1 = F.interpolate(image_k1, size=(h, w), mode="area")
+        # Inverse depth is what averages well across an edge; area-average it, then invert.
+        depth_k = 1.0 / F.interpolate(1.0 / depth_k.clamp(min=1e-3), size=(h, w), mode="area")
+        K = scale_intrinsics(K, w / W, h / H)
+    gray_k, gray_k1 = _gray(image_k), _gray(image_k1)
+    points = backproject(depth_k, K)
+    B = points.shape[0]
+    usable = (depth_k < max_depth).view(B, 1, -1)
+    # Pixels with no texture add nothing but noise; keep those with some gradient.
+    grad_k = _image_gradients(gray_k).abs().sum(1, keepdim=True).view(B, 1, -1)
+    usable = usable & (grad_k > 1e-3)
+    source = torch.cat([gray_k1, _image_gradients(gray_k1)], 1)
+    return points.view(B, 3, -1), gray_k.view(B, 1, -1), source, usable, K
+
+
+def _residuals(T_source_target, points, target, source, usable, K):
+    """Residuals ``(B, 1, N)``, source gradients at the warped positions ``(B, 2, N)``, the
+    points in the source frame ``(B, 3, N)`` and the valid mask ``(B, 1, N)``."""
+    B, _, N = points.shape
+    moved = transform_points(T_source_target, points.view(B, 3, N, 1)).view(B, 3, N)
+    pix, in_front = project(moved.view(B, 3, N, 1), K)
+    pix, in_front = pix.view(B, 2, N), in_front.view(B, 1, N)
+    h, w = source.shape[-2:]
+    u, v = pix[:, 0], pix[:, 1]
+    grid = torch.stack([(2 * u + 1) / w - 1, (2 * v + 1) / h - 1], -1).unsqueeze(1)
+    sampled = F.grid_sample(source, grid, mode="bilinear", padding_mode="border", align_corners=False)[:, :, 0]
+    inside = ((u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)).unsqueeze(1)
+    valid = usable & in_front & inside
+    return sampled[:, :1] - target, sampled[:, 1:], moved, valid
+
+
+def _point_gradient(grad, moved, K):
+    """``d residual / d point`` ``(B, N, 3)``: the source image gradient ``(B, 2, N)`` times the
+    derivative of the projection at the points ``moved`` ``(B, 3, N)`` in the source frame."""
+    x, y, z = moved[:, 0], moved[:, 1], moved[:, 2].clamp(min=1e-3)
+    gu, gv = grad[:, 0] * K[:, 0, 0].view(-1, 1), grad[:, 1] * K[:, 1, 1].view(-1, 1)
+    return torch.stack([gu / z, gv / z, -(gu * x + gv * y) / z**2], -1)
+
+
+def _evaluate(T_k1_k, directions, K):
+    """Residuals ``(B, N)``, their Jacobian ``(B, N, 6)`` for the left increment
+    ``T_k1_k <- [R(w), v] T_k1_k`` and the valid mask ``(B, N)``, over every direction.
+
+    Forward (frame k from k+1): a point ``X`` of frame k lands at ``X' = T_k1_k X``, and the
+    increment moves it by ``v + w x X'``: ``J = [g, X' x g]`` with ``g = d r / d X'``.
+    Backward (frame k+1 from k, only with the depth of k+1): ``X' = T_k_k1 X`` with
+    ``T_k_k1 = T_k1_k^-1``, which the increment turns into ``T_k_k1 [R(-w), -v]``:
+    ``J = [-q, q x X]`` with ``q = R_k_k1^T g``.
+    """
+    residuals, jacobians, valids = [], [], []
+    for backward, (points, target, source, usable) in enumerate(directions):
+        T = invert_se3(T_k1_k) if backward else T_k1_k
+        residual, grad, moved, valid = _residuals(T, points, target, source, usable, K)
+        g = _point_gradient(grad, moved, K)
+        if backward:
+            q = g @ T[:, :3, :3]  # rows: (R^T g)^T
+            J = torch.cat([-q, torch.cross(q, points.transpose(1, 2), dim=-1)], -1)
+        else:
+            J = torch.cat([g, torch.cross(moved.transpose(1, 2), g, dim=-1)], -1)
+        residuals.append(residual[:, 0])
+        jacobians.append(J)
+        valids.append(valid[:, 0])
+    return torch.cat(residuals, 1), torch.cat(jacobians, 1), torch.cat(valids, 1)
+
+
+def _huber_cost(residual, valid, huber):
+    """Mean Huber cost ``(B,)`` over the valid entries of each pair's residuals ``(B, N)``."""
+    a = residual.abs()
+    rho = torch.where(a <= huber, 0.5 * a**2, huber * (a - 0.5 * huber))
+    return (rho * valid).sum(1) / valid.sum(1).clamp(min=1)
+
+
+def refine_pose(image_k: torch.Tensor, image_k1: torch.Tensor, depth_k: torch.Tensor, K: torch.Tensor,
+                pose_init: torch.Tensor, settings: RefineSettings = RefineSettings(),
+                depth_k1: torch.Tensor | None = None) -> torch.Tensor:
+    """Refine ``T_k_k1`` so that ``I_k`` is best synthesised from ``I_k1`` with depth ``D_k``
+    (and, given ``depth_k1``, also ``I_k1`` from ``I_k`` with ``D_k1``).
+
+    Args:
+        image_k, image_k1: ``(B, 3, H, W)`` in [0, 1] (or ``(B, 1, H, W)`` grey).
+        depth_k: ``(B, 1, H, W)`` metres, the depth of frame ``k``.
+        K: ``(B, 3, 3)`` intrinsics at ``(H, W)``.
+        pose_init: ``(B, 6)`` starting pose vectors of ``T_k_k1`` (the pose network's).
+        depth_k1: ``(B, 1, H, W)`` or None: the depth of frame ``k+1``, for the symmetric cost
+            (errors of the two depth maps then pull the pose in opposite directions).
+
+    Returns:
+        ``(B, 6)`` float32 refined pose vectors. An update is kept only when it lowers the pair's
+        cost, so refinement never makes the photometric fit at a level worse.
+    """
+    if image_k.ndim != 4 or image_k.shape != image_k1.shape:
+        raise ValueError(f"image_k and image_k1 must be one (B, C, H, W) shape, got {tuple(image_k.shape)}, {tuple(image_k1.shape)}")
+    B, _, H, W = image_k.shape
+    for name, d in (("depth_k", depth_k), ("depth_k1", depth_k1)):
+        if d is not None and d.shape != (B, 1, H, W):
+            raise ValueError(f"{name} must be (B, 1, H, W) = {(B, 1, H, W)}, got {tuple(d.shape)}")
+    if K.shape != (B, 3, 3) or pose_init.shape != (B, 6):
+        raise ValueError(f"K must be (B, 3, 3) and pose_init (B, 6), got {tuple(K.shape)}, {tuple(pose_init.shape)}")
+    T = invert_se3(pose_vec_to_matrix(pose_init.detach().float()))  # T_k1_k, refined in place
+    huber = settings.huber
+    with torch.no_grad():
+        for level in settings.levels:
+            points, target, source, usable, K_s = _level_inputs(image_k.float(), image_k1.float(), depth_k.float(), K.float(), level, settings.max_depth)
+            directions = [(points, target, source, usable)]
+            if depth_k1 is not None:
+                *back, _ = _level_inputs(image_k1.float(), image_k.float(), depth_k1.float(), K.float(), level, settings.max_depth)
+                directions.append(tuple(back))
+            damping = torch.full((B,), 1e-3, device=T.device)
+            r, J, valid = _evaluate(T, directions, K_s)
+            cost = _huber_cost(r, valid, huber)
+            for _ in range(settings.iterations):
+                weight = torch.where(r.abs() <= huber, torch.ones_like(r), huber / r.abs().clamp(min=1e-12)) * valid
+                Jw = J * weight.unsqueeze(-1)
+                hessian = (Jw.transpose(1, 2) @ J).double()
+                gradient = (Jw * r.unsqueeze(-1)).sum(1).double()
+                diag = torch.diagonal(hessian, dim1=1, dim2=2).clamp(min=1e-9)
+                system = hessian + damping.double().view(B, 1, 1) * torch.diag_embed(diag)
+                xi = torch.nan_to_num(-torch.linalg.solve(system, gradient.unsqueeze(-1))[..., 0]).float()
+                candidate = _increment(xi) @ T
+                new_r, new_J, new_valid = _evaluate(candidate, directions, K_s)
+                new_cost = _huber_cost(new_r, new_valid, huber)
+                better = new_cost < cost
+                T = torch.where(better.view(B, 1, 1), candidate, T)
+                r = torch.where(better.view(B, 1), new_r, r)
+                J = torch.where(better.view(B, 1, 1), new_J, J)
+                valid = torch.where(better.view(B, 1), new_valid, valid)
+                cost = torch.where(better, new_cost, cost)
+                damping = torch.where(better, damping * 0.3, damping * 10.0).clamp(1e-6, 1e6)
+    return matrix_to_pose_vec(invert_se3(T)).float()
+
+
+class RefinedEngine(Engine):
+    """An :class:`~undeepvo.inference.engine.Engine` whose poses are the base engine's, refined by
+    :func:`refine_pose` with the symmetric cost on the base engine's depth of both frames. Depth
+    is the base engine's, unchanged.
+
+    Translation comes out in the real camera's metres: the warp uses the camera's intrinsics at the
+    network size and the focal-normalised depth (see :mod:`undeepvo.inference.engine`).
+    """
+
+    def __init__(self, base: Engine, settings: RefineSettings = RefineSettings()):
+        self.base = base
+        self.settings = settings
+        self.size = base.size
+        self.train_camera = base.train_camera
+        self.device = base.device
+        self.precision = base.precision
+        self.workers = base.workers
+        self.checkpoint_step = base.checkpoint_step
+        if hasattr(base, "config"):
+            self.config = base.config
+
+    def depth(self, frames, camera: Camera | None = None):
+        return self.base.depth(frames, camera)
+
+    def pose_vectors(self, frames_k, frames_k1, camera: Camera | None = None):
+        device = self.device  # refine where the networks run (CUDA when they do)
+        init = self.base.pose_vectors(frames_k, frames_k1, camera).float().to(device)
+        n = len(frames_k)
+        if n > 1 and torch.equal(frames_k[1:], frames_k1[:-1]):
+            # Consecutive pairs of one run of frames (what inference passes): each depth once.
+            depth = self.base.depth(torch.cat([frames_k, frames_k1[-1:]]), camera).float().to(device)
+            depth_k, depth_k1 = depth[:-1], depth[1:]
+        else:
+            depth_k = self.base.depth(frames_k, camera).float().to(device)
+            depth_k1 = self.base.depth(frames_k1, camera).float().to(device)
+        net_camera = (camera if camera is not None else self.train_camera).resized(*self.size)
+        K = net_camera.K_tensor(device=device).expand(n, 3, 3)
+        return refine_pose(frames_k.float().to(device), frames_k1.float().to(device), depth_k, K, init, self.settings, depth_k1)
+
+    def map_ordered(self, fn, items):
+        return self.base.map_ordered(fn, items)

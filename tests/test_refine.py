@@ -1,0 +1,155 @@
+"""Test-time pose refinement (undeepvo.inference.refine) on exact ground truth of turning frames."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from undeepvo.geometry.camera import Camera
+from undeepvo.geometry.pose import matrix_to_pose_vec
+from undeepvo.inference.refine import RefineSettings, refine_pose
+from undeepvo.models.pose_net import MIRROR_SIGNS
+
+SKY_DEPTH_M = 1000.0
+
+
+@pytest.fixture(scope="module")
+def turning_pairs():
+    """Three consecutive-frame pairs of the synthetic world that turn by 2 deg or more (left and
+    right), with exact depth of the first frame and the GT ``T_k_k1`` as pose vectors."""
+    from undeepvo.synth.render import render_views
+    from undeepvo.synth.world import build_world
+
+    world, route = build_world(seed=0, sequence="00", frames=400)
+    T = route.T_world_cam0
+    rel = np.linalg.inv(T[:-1]) @ T[1:]
+    yaw = np.degrees(matrix_to_pose_vec(torch.from_numpy(rel))[:, 4].numpy())
+    left, right = np.flatnonzero(yaw <= -2.0), np.flatnonzero(yaw >= 2.0)
+    assert len(left) and len(right), "the test world must turn both ways"
+    picks = [int(left[len(left) // 2]), int(right[len(right) // 2]), int(right[0])]
+    W, H = 256, 80
+    camera = Camera(0.58 * W, 0.58 * W, (W - 1) / 2, (H - 1) / 2, W, H)
+    views = np.concatenate([np.stack([T[k], T[k + 1]]) for k in picks])
+    rgb, depth = render_views(world, views, camera)
+    depth = torch.where(torch.isfinite(depth), depth, torch.full_like(depth, SKY_DEPTH_M))
+    img = rgb.permute(0, 3, 1, 2).float()
+    return {
+        "image_k": img[0::2], "image_k1": img[1::2], "depth_k": depth[0::2, None].float(), "depth_k1": depth[1::2, None].float(),
+        "K": camera.K_tensor()[None].expand(len(picks), 3, 3),
+        "gt": matrix_to_pose_vec(torch.from_numpy(rel[picks])).float(), "yaw_deg": yaw[picks],
+    }
+
+
+def _errors(pose, gt):
+    t = (pose[:, :3] - gt[:, :3]).norm(dim=1) / gt[:, :3].norm(dim=1)
+    r = torch.rad2deg((pose[:, 3:] - gt[:, 3:]).abs().max(dim=1).values)
+    return t, r
+
+
+@pytest.mark.parametrize("symmetric", [False, True])
+@pytest.mark.parametrize("start", ["shrunk", "no_motion"])
+def test_refinement_recovers_the_true_motion_of_turning_pairs(turning_pairs, start, symmetric):
+    s = turning_pairs
+    gt = s["gt"]
+    assert np.all(np.abs(s["yaw_deg"]) >= 2.0)
+    # "shrunk": what a pose network regressing to the mean predicts (60 % of the step, 60 % of the turn).
+    init = 0.6 * gt if start == "shrunk" else torch.zeros_like(gt)
+    pose = refine_pose(s["image_k"], s["image_k1"], s["depth_k"], s["K"], init, depth_k1=s["depth_k1"] if symmetric else None)
+    t_err, r_err = _errors(pose, gt)
+    t0, r0 = _errors(init, gt)
+    assert torch.all(t_err < 0.05), f"translation error {t_err} (start {t0})"
+    assert torch.all(r_err < 0.1), f"rotation error {r_err} deg (start {r0})"
+    assert torch.all(torch.sign(pose[:, 4]) == torch.sign(gt[:, 4]))
+
+
+def test_refinement_started_at_the_truth_stays_next_to_it(turning_pairs):
+    """At 256x80 the photometric optimum lies within about 3 % of the true step (pixels are
+    ~0.5 deg wide), so a start at the truth may move, but only that far."""
+    s = turning_pairs
+    pose = refine_pose(s["image_k"], s["image_k1"], s["depth_k"], s["K"], s["gt"])
+    t_err, r_err = _errors(pose, s["gt"])
+    assert torch.all(t_err < 0.04) and torch.all(r_err < 0.05), (t_err, r_err)
+
+
+def test_refinement_of_the_mirrored_pair_gives_the_mirrored_pose(turning_pairs):
+    s = turning_pairs
+    K = s["K"].clone()
+    K[:, 0, 2] = s["image_k"].shape[-1] - 1 - K[:, 0, 2]
+    signs = torch.tensor(MIRROR_SIGNS)
+    init = 0.6 * s["gt"]
+    pose = refine_pose(s["image_k"], s["image_k1"], s["depth_k"], s["K"], init)
+    mirrored = refine_pose(s["image_k"].flip(-1), s["image_k1"].flip(-1), s["depth_k"].flip(-1), K, init * signs)
+    torch.testing.assert_close(mirrored * signs, pose, atol=0.02, rtol=0.0)
+    assert torch.all(torch.sign(mirrored[:, 4]) == -torch.sign(s["gt"][:, 4]))
+
+
+def test_refinement_checks_shapes_and_settings(turning_pairs):
+    s = turning_pairs
+    with pytest.raises(ValueError, match="depth_k"):
+        refine_pose(s["image_k"], s["image_k1"], s["depth_k"][:, :, :-1], s["K"], s["gt"])
+    with pytest.raises(ValueError, match="depth_k1"):
+        refine_pose(s["image_k"], s["image_k1"], s["depth_k"], s["K"], s["gt"], depth_k1=s["depth_k1"][:1])
+    with pytest.raises(ValueError, match="pose_init"):
+        refine_pose(s["image_k"], s["image_k1"], s["depth_k"], s["K"], s["gt"][:, :5])
+    with pytest.raises(ValueError, match="iterations"):
+        RefineSettings(iterations=0)
+
+
+def test_infer_refine_writes_refined_poses(tiny_checkpoint, tiny_kitti, tmp_path):
+    from undeepvo.cli import main as cli
+    from undeepvo.data.kitti import read_poses
+
+    seq = tiny_kitti / "sequences" / "00"
+    plain, refined = tmp_path / "plain", tmp_path / "refined"
+    assert cli(["infer", str(seq), "--checkpoint", str(tiny_checkpoint), "--out", str(plain), "--no-progress", "--no-depth"]) == 0
+    assert cli(["infer", str(seq), "--checkpoint", str(tiny_checkpoint), "--out", str(refined), "--no-progress",
+                "--no-depth", "--refine"]) == 0
+    assert json.loads((plain / "infer.json").read_text())["pose_refinement"] is False
+    assert json.loads((refined / "infer.json").read_text())["pose_refinement"] is True
+    a, b = read_poses(plain / "poses.txt"), read_poses(refined / "poses.txt")
+    assert a.shape == b.shape and np.all(np.isfinite(b))
+    assert not np.allclose(a, b)  # refinement changed the untrained network's poses
+
+
+def _blur(x):
+    k = torch.tensor([1.0, 4.0, 6.0, 4.0, 1.0])
+    k = (k[:, None] * k[None]) / 256
+    return torch.nn.functional.conv2d(torch.nn.functional.pad(x, (2, 2, 2, 2), mode="replicate"),
+                                      k.expand(x.shape[1], 1, 5, 5).contiguous(), groups=x.shape[1])
+
+
+@pytest.mark.parametrize("backward", [False, True])
+def test_analytic_jacobian_agrees_with_finite_differences(turning_pairs, backward):
+    """Each of the six columns of ``d residual / d xi`` against central differences of the residual
+    under the increment itself. A sign or axis error gives a correlation near -1 or 0."""
+    from undeepvo.inference.refine import _evaluate, _increment, _level_inputs
+
+    s = turning_pairs
+    src, dst, depth = (s["image_k1"], s["image_k"], s["depth_k1"]) if backward else (s["image_k"], s["image_k1"], s["depth_k"])
+    # Blurred twice, so that the bilinear interpolant the numeric side differentiates is smooth.
+    points, target, source, usable, K = _level_inputs(_blur(_blur(src[:1])), _blur(_blur(dst[:1])), depth[:1], s["K"][:1], 0, 60.0)
+    from undeepvo.geometry.pose import invert_se3, pose_vec_to_matrix
+
+    T = invert_se3(pose_vec_to_matrix(s["gt"][:1]))
+    directions = [None, (points, target, source, usable)] if backward else [(points, target, source, usable)]
+    if backward:  # evaluate only the backward direction: a forward one with nothing usable
+        empty = torch.zeros_like(usable)
+        directions[0] = (points, target, source, empty)
+    r, J, valid = _evaluate(T, directions, K)
+    for j, h in enumerate([1e-2] * 3 + [1e-3] * 3):
+        xi = torch.zeros(1, 6)
+        xi[0, j] = h
+        r_plus, _, v_plus = _evaluate(_increment(xi) @ T, directions, K)
+        r_minus, _, v_minus = _evaluate(_increment(-xi) @ T, directions, K)
+        both = (valid & v_plus & v_minus)[0]
+        numeric = ((r_plus - r_minus) / (2 * h))[0, both]
+        analytic = J[0, both, j]
+        corr = torch.corrcoef(torch.stack([numeric, analytic]))[0, 1]
+        slope = float((analytic * numeric).sum() / (analytic * analytic).sum())
+        # Measured: correlation 0.985-0.994, slope 1.02-1.07 (central-difference image gradients
+        # against the bilinear interpolant).
+        assert both.sum() > 1000 and corr > 0.95 and 0.9 < slope < 1.15, f"column {j}: correlation {corr:.3f}, slope {slope:.3f}"
