@@ -87,36 +87,37 @@ def main(argv=None) -> int:
         sets = [f"train.seed={args.train_seed}", "train.val_frames=100", *args.overrides]
         run(["train", "--data", str(data), "--preset", "cpu", "--out", str(run_dir), "--minutes", str(args.minutes),
              "--no-progress", *[a for s in sets for a in ("--set", s)]], log)
-    est = out / "est"
-    est.mkdir(exist_ok=True)
     depth = {}
-    for seq in args.test:
-        infer_dir = out / "infer" / seq
-        run(["infer", str(data / "sequences" / seq), "--checkpoint", str(run_dir / "checkpoints" / "last.pt"),
-             "--out", str(infer_dir)], log)
-        (est / f"{seq}.txt").write_text((infer_dir / "poses.txt").read_text())
-        run(["eval", "depth", "--gt", str(data / "sequences" / seq / "depth_2"), "--pred", str(infer_dir / "depth"),
-             "--json", str(out / f"depth_{seq}.json")], log)
-        depth[seq] = json.loads((out / f"depth_{seq}.json").read_text())["metrics"]
-    run(["eval", "odom", "--gt", str(data / "poses"), "--est", str(est), "--align", "none",
-         "--json", str(out / "odom.json"), "--plots", str(out / "plots")], log)
-    odom = json.loads((out / "odom.json").read_text())
+    odom = score_odometry(out, data, run_dir, args.test, log, "", depth)
     report = summarise(odom, depth, args, log, run_dir, "pose network alone")
     if args.refine:
-        est = out / "est_refined"
-        est.mkdir(exist_ok=True)
-        for seq in args.test:
-            infer_dir = out / "infer_refined" / seq
-            run(["infer", str(data / "sequences" / seq), "--checkpoint", str(run_dir / "checkpoints" / "last.pt"),
-                 "--out", str(infer_dir), "--refine", "--no-depth"], log)
-            (est / f"{seq}.txt").write_text((infer_dir / "poses.txt").read_text())
-        run(["eval", "odom", "--gt", str(data / "poses"), "--est", str(est), "--align", "none",
-             "--json", str(out / "odom_refined.json"), "--plots", str(out / "plots_refined")], log)
-        refined = json.loads((out / "odom_refined.json").read_text())
+        refined = score_odometry(out, data, run_dir, args.test, log, "_refined")
         report += "\n" + summarise(refined, depth, args, log, run_dir, "refined at test time (infer --refine)")
     (out / "acceptance.md").write_text(report)
     print(report)
     return 0
+
+
+def score_odometry(out: Path, data: Path, run_dir: Path, test: list[str], log: list[str], suffix: str,
+                   depth: dict | None = None) -> dict:
+    """``undeepvo infer`` on each held-out sequence (``--refine`` when ``suffix`` is ``"_refined"``),
+    then ``eval odom`` with no alignment into ``OUT/odom{suffix}.json``, which is returned. With a
+    ``depth`` dict, the depth maps are written and scored too (``depth[seq]``: the metrics)."""
+    est = out / f"est{suffix}"
+    est.mkdir(exist_ok=True)
+    refine = ["--refine"] if suffix == "_refined" else []
+    for seq in test:
+        infer_dir = out / f"infer{suffix}" / seq
+        run(["infer", str(data / "sequences" / seq), "--checkpoint", str(run_dir / "checkpoints" / "last.pt"),
+             "--out", str(infer_dir), *refine, *([] if depth is not None else ["--no-depth"])], log)
+        (est / f"{seq}.txt").write_text((infer_dir / "poses.txt").read_text())
+        if depth is not None:
+            run(["eval", "depth", "--gt", str(data / "sequences" / seq / "depth_2"), "--pred", str(infer_dir / "depth"),
+                 "--json", str(out / f"depth_{seq}.json")], log)
+            depth[seq] = json.loads((out / f"depth_{seq}.json").read_text())["metrics"]
+    run(["eval", "odom", "--gt", str(data / "poses"), "--est", str(est), "--align", "none",
+         "--json", str(out / f"odom{suffix}.json"), "--plots", str(out / f"plots{suffix}")], log)
+    return json.loads((out / f"odom{suffix}.json").read_text())
 
 
 def summarise(odom: dict, depth: dict, args, log: list[str], run_dir: Path, poses: str) -> str:

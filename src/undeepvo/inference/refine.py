@@ -20,10 +20,11 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
+from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
 from undeepvo.geometry.camera import Camera, scale_intrinsics
 from undeepvo.geometry.pose import invert_se3, matrix_to_pose_vec, pose_vec_to_matrix
-from undeepvo.geometry.warp import backproject, project, transform_points
+from undeepvo.geometry.warp import backproject, project, sample_image, transform_points
 from undeepvo.inference.engine import Engine
 
 
@@ -65,17 +66,10 @@ def _image_gradients(image: torch.Tensor) -> torch.Tensor:
 
 
 def _increment(xi: torch.Tensor) -> torch.Tensor:
-    """``(B, 4, 4)`` transform ``[R(w), v]`` of an update ``xi = (v, w)`` ``(B, 6)`` (Rodrigues for ``R``)."""
-    v, w = xi[:, :3], xi[:, 3:]
-    theta = w.norm(dim=1, keepdim=True).clamp(min=1e-12)
-    k = w / theta
-    zero = torch.zeros_like(k[:, 0])
-    Kx = torch.stack([zero, -k[:, 2], k[:, 1], k[:, 2], zero, -k[:, 0], -k[:, 1], k[:, 0], zero], 1).view(-1, 3, 3)
-    s, c = torch.sin(theta).view(-1, 1, 1), torch.cos(theta).view(-1, 1, 1)
-    eye = torch.eye(3, dtype=xi.dtype, device=xi.device).expand_as(Kx)
+    """``(B, 4, 4)`` transform ``[R(w), v]`` of an update ``xi = (v, w)`` ``(B, 6)``, ``w`` an axis-angle."""
     T = torch.eye(4, dtype=xi.dtype, device=xi.device).repeat(len(xi), 1, 1)
-    T[:, :3, :3] = eye + s * Kx + (1 - c) * (Kx @ Kx)
-    T[:, :3, 3] = v
+    T[:, :3, :3] = axis_angle_to_rotation_matrix(xi[:, 3:])
+    T[:, :3, 3] = xi[:, :3]
     return T
 
 
@@ -105,16 +99,12 @@ def _residuals(T_source_target, points, target, source, usable, K):
     """Residuals ``(B, 1, N)``, source gradients at the warped positions ``(B, 2, N)``, the
     points in the source frame ``(B, 3, N)`` and the valid mask ``(B, 1, N)``."""
     B, _, N = points.shape
-    moved = transform_points(T_source_target, points.view(B, 3, N, 1)).view(B, 3, N)
-    pix, in_front = project(moved.view(B, 3, N, 1), K)
-    pix, in_front = pix.view(B, 2, N), in_front.view(B, 1, N)
-    h, w = source.shape[-2:]
-    u, v = pix[:, 0], pix[:, 1]
-    grid = torch.stack([(2 * u + 1) / w - 1, (2 * v + 1) / h - 1], -1).unsqueeze(1)
-    sampled = F.grid_sample(source, grid, mode="bilinear", padding_mode="border", align_corners=False)[:, :, 0]
-    inside = ((u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)).unsqueeze(1)
-    valid = usable & in_front & inside
-    return sampled[:, :1] - target, sampled[:, 1:], moved, valid
+    moved = transform_points(T_source_target, points.view(B, 3, N, 1))  # (B, 3, N, 1): warp.py's image layout
+    pix, in_front = project(moved, K)
+    sampled, inside = sample_image(source, pix)
+    valid = usable & (in_front & inside).view(B, 1, N)
+    sampled = sampled.view(B, -1, N)
+    return sampled[:, :1] - target, sampled[:, 1:], moved.view(B, 3, N), valid
 
 
 def _point_gradient(grad, moved, K):
@@ -237,8 +227,16 @@ class RefinedEngine(Engine):
         self.checkpoint_step = base.checkpoint_step
         if hasattr(base, "config"):
             self.config = base.config
+        # The frames, camera and depth of the last pose_vectors call: inference asks for the depth
+        # of the same frames right after (infer_frames), which then need no second network pass.
+        self._last_depth: tuple[torch.Tensor, Camera | None, torch.Tensor] | None = None
 
     def depth(self, frames, camera: Camera | None = None):
+        if self._last_depth is not None:
+            seen, seen_camera, depth = self._last_depth
+            n = len(frames)
+            if seen_camera == camera and n <= len(seen) and torch.equal(seen[-n:], frames):
+                return depth[-n:]
         return self.base.depth(frames, camera)
 
     def pose_vectors(self, frames_k, frames_k1, camera: Camera | None = None):
@@ -247,8 +245,10 @@ class RefinedEngine(Engine):
         n = len(frames_k)
         if n > 1 and torch.equal(frames_k[1:], frames_k1[:-1]):
             # Consecutive pairs of one run of frames (what inference passes): each depth once.
-            depth = self.base.depth(torch.cat([frames_k, frames_k1[-1:]]), camera).float().to(device)
-            depth_k, depth_k1 = depth[:-1], depth[1:]
+            frames = torch.cat([frames_k, frames_k1[-1:]])
+            depth = self.base.depth(frames, camera)
+            self._last_depth = (frames, camera, depth)
+            depth_k, depth_k1 = depth[:-1].float().to(device), depth[1:].float().to(device)
         else:
             depth_k = self.base.depth(frames_k, camera).float().to(device)
             depth_k1 = self.base.depth(frames_k1, camera).float().to(device)
