@@ -29,6 +29,7 @@ from undeepvo.bench import (
 from undeepvo.cli import main
 from undeepvo.errors import ConfigError
 from undeepvo.models import DepthNet, PoseNet
+from undeepvo.utils.precision import native_bf16
 
 
 def positive_finite(value) -> bool:
@@ -80,7 +81,14 @@ def test_quick_bench_cli_writes_the_documented_json(tmp_path, capsys):
     assert positive_finite(result["matmul_peak_gops_int8"])
     train = result["training"]["cpu"]  # --quick: the cpu preset, eager only (no minutes of compiling)
     assert positive_finite(train["eager_samples_per_s"]) and train["fast_samples_per_s"] is None
-    assert train["size"] == [64, 32] and train["batch_size"] == 4 and train["precision"] == "fp32"
+    assert train["size"] == [64, 32] and train["batch_size"] == 4
+    # The cpu preset's precision is "auto": bf16 where this CPU computes it natively, else fp32; the
+    # eager fp32 reference is always timed, and eager at that precision beside it when they differ.
+    assert train["precision"] == ("bf16" if native_bf16("cpu") else "fp32")
+    if train["precision"] == "fp32":
+        assert train["eager_precision_samples_per_s"] is None
+    else:
+        assert positive_finite(train["eager_precision_samples_per_s"])
     machine = result["machine"]
     assert machine["threads"] == 1 and machine["torch"] and machine["cpu"] is not None and machine["platform"]
     # The width is a choice: the other preset's model is reported beside it, at the same size.

@@ -226,3 +226,18 @@ def test_ssim_known_values_and_kornia_agreement():
     sx, sy, sxy = pool(xp * xp) - mx**2, pool(yp * yp) - my**2, pool(xp * yp) - mx * my
     ref = (2 * mx * my + 1e-4) * (2 * sxy + 9e-4) / ((mx**2 + my**2 + 1e-4) * (sx + sy + 9e-4))
     torch.testing.assert_close(ssim(x, y), ref, atol=1e-4, rtol=0)
+
+
+@pytest.mark.parametrize("compiling", [False, True])
+def test_box_mean_both_forms_equal_avg_pool_with_gradients(monkeypatch, compiling):
+    """The 3x3 box mean of SSIM has an eager form (a depthwise convolution) and a form for
+    torch.compile (9 shifted views, fused by inductor); both must be avg_pool2d, values and gradients."""
+    from undeepvo.losses.photometric import box_mean_3x3
+
+    monkeypatch.setattr(torch.compiler, "is_compiling", lambda: compiling)
+    x = torch.rand(2, 5, 7, 9, dtype=torch.float64, requires_grad=True)
+    out = box_mean_3x3(x)
+    ref = torch.nn.functional.avg_pool2d(x, 3, 1)
+    torch.testing.assert_close(out, ref, rtol=0, atol=1e-12)
+    g = torch.randn_like(ref)
+    torch.testing.assert_close(torch.autograd.grad(out, x, g)[0], torch.autograd.grad(ref, x, g)[0], rtol=0, atol=1e-12)

@@ -80,3 +80,22 @@ def test_auto_compile_only_for_runs_long_enough_to_win_it_back():
     assert should_compile(True, 10, None) and not should_compile(False, 10_000, None)
     with pytest.raises(ValueError, match="train.compile"):
         should_compile("yes", 10, None)
+
+
+def test_auto_precision_is_bf16_only_where_the_device_computes_it_natively(monkeypatch):
+    from undeepvo.errors import ConfigError
+    from undeepvo.utils import precision as prec
+
+    assert resolve_config("cpu")["train"]["precision"] == "auto"
+    assert resolve_config("paper")["train"]["precision"] == "fp32"  # the paper's default is untouched
+    for amx, avx512_bf16, expected in ((False, False, "fp32"), (True, False, "bf16"), (False, True, "bf16")):
+        monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda amx=amx: amx)
+        monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda v=avx512_bf16: v)
+        assert prec.resolve_precision("auto", "cpu") == expected
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert prec.resolve_precision("auto", "cuda") == "fp32"
+    assert prec.resolve_precision("fp32", "cpu") == "fp32" and prec.resolve_precision("bf16", "cpu") == "bf16"
+    with pytest.raises(ConfigError, match="train.precision=fp16 needs a CUDA GPU"):
+        prec.resolve_precision("fp16", "cpu")
+    with pytest.raises(ConfigError, match="train.precision must be one of"):
+        prec.resolve_precision("fp8", "cpu")

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from undeepvo.errors import ConfigError
-from undeepvo.utils.precision import PRECISIONS
+from undeepvo.utils.precision import TRAIN_PRECISIONS
 
 DEFAULT_CONFIG: dict = {
     "data": {
@@ -96,10 +96,13 @@ DEFAULT_CONFIG: dict = {
         "epochs": 25,  # used when neither --steps nor --minutes is given
         "steps": None,
         "minutes": None,  # wall-clock budget; the schedule is then planned from measured speed
-        "precision": "fp32",  # fp32 | bf16 (CPU/GPU autocast) | fp16 (GPU, with GradScaler)
+        # fp32 | bf16 (CPU/GPU autocast) | fp16 (GPU, with GradScaler) | auto (bf16 where the device
+        # has native bf16, else fp32; utils/precision.py). The run's summary.json records the choice.
+        "precision": "fp32",
         "channels_last": False,
         # torch.compile the loss (training/step.py): "auto" (runs of at least 3000 steps or 30
-        # minutes: compiling takes 3-4 minutes on 2 cores and wins 1.23x a step), true or false.
+        # minutes: compiling takes 3-4 minutes on 2 cores and wins 1.23x a step in fp32, 1.31x in
+        # bf16), true or false.
         "compile": "auto",
         "seed": 0,
         "grad_clip": 10.0,  # max global grad norm; None disables
@@ -126,10 +129,12 @@ PRESETS: dict[str, dict] = {
     # BatchNorm (not in the paper): from scratch on 2 cores it was the difference between a network
     # that still predicted one average scene after 400 steps (val Abs Rel 0.38, translation ratio
     # 0.17) and one that used the image (Abs Rel 0.27, ratio 0.96 after 200 steps).
+    # precision "auto": bf16 on a CPU with native bf16 (AMX: a training step 0.66 -> 0.51 s eager),
+    # fp32 on one without, where emulated bf16 is many times slower.
     "cpu": {
         "data": {"size": [256, 80]},
         "model": {"width": 0.25, "pose_width": 0.5, "norm": "batch", "padding": "replicate"},
-        "train": {"batch_size": 4, "precision": "fp32", "checkpoint_every": 100, "val_every": 500, "image_every": 250},
+        "train": {"batch_size": 4, "precision": "auto", "checkpoint_every": 100, "val_every": 500, "image_every": 250},
     },
 }
 
@@ -373,7 +378,7 @@ SCHEMA: dict[str, dict[str, Value]] = {
         "epochs": _int(1),
         "steps": _int(1, nullable=True),
         "minutes": _float(0, low_open=True, nullable=True),
-        "precision": _choice(*PRECISIONS),
+        "precision": _choice(*TRAIN_PRECISIONS),
         "channels_last": _BOOL,
         "compile": _choice("auto", True, False),
         "seed": _int(0),

@@ -1,7 +1,8 @@
 """Training speed: samples/s of the trainer's own step (:class:`~undeepvo.training.step.TrainStep`),
-eager against the fast (compiled) path, measured in the same run and interleaved.
+fp32 eager against the default fast path (the preset's precision, compiled loss), measured in the
+same run and interleaved.
 
-A sample is one stereo pair of frames (4 images, 2 pose pairs). Eager and fast steps alternate
+A sample is one stereo pair of frames (4 images, 2 pose pairs). The paths' steps alternate
 after warm-up, so a change in machine load hits both alike and their ratio stays meaningful.
 """
 
@@ -13,6 +14,7 @@ import time
 import torch
 
 from undeepvo.training.distributed import DistInfo
+from undeepvo.utils.precision import resolve_precision
 
 # A KITTI colour camera (sequence 00, 1241x376); only its shape matters for speed.
 KITTI_LIKE_CAMERA = (718.856, 718.856, 607.1928, 185.2157, 1241, 376)
@@ -35,8 +37,9 @@ def random_training_batch(config: dict) -> dict:
     return batch
 
 
-def build_train_step(config: dict, compile: bool):
-    """The trainer's step for ``config`` on the CPU, with fresh networks (seed 0) and Adam."""
+def build_train_step(config: dict, compile: bool, precision: str | None = None):
+    """The trainer's step for ``config`` on the CPU, with fresh networks (seed 0) and Adam.
+    ``precision``: overrides ``train.precision`` (None: that setting, resolved on this machine)."""
     from undeepvo.losses.undeepvo import UnDeepVOLoss
     from undeepvo.models.undeepvo import UnDeepVO
     from undeepvo.training.step import TrainStep
@@ -49,7 +52,8 @@ def build_train_step(config: dict, compile: bool):
     optimizer = torch.optim.Adam(model.parameters(), lr=tcfg["lr"], betas=tuple(tcfg["betas"]))
     scaler = torch.amp.GradScaler("cpu", enabled=False)
     cpu = DistInfo(rank=0, world_size=1, local_rank=0, device=torch.device("cpu"))
-    return TrainStep(model, model, UnDeepVOLoss(config["loss"]), optimizer, scaler, precision=tcfg["precision"],
+    precision = precision or resolve_precision(tcfg["precision"], "cpu")
+    return TrainStep(model, model, UnDeepVOLoss(config["loss"]), optimizer, scaler, precision=precision,
                      dist=cpu, grad_clip=tcfg["grad_clip"], compile=compile)
 
 
@@ -60,22 +64,35 @@ def _seconds(step, batch) -> float:
 
 
 def bench_training(config: dict, *, fast: bool = True, warmup: int = 1, repeats: int = 5, log=lambda message: None) -> dict:
-    """Samples/s of eager and (with ``fast``) compiled training steps for ``config``.
+    """Samples/s of the reference step and of the default (fast) training path for ``config``.
+
+    The paths, timed interleaved in one run:
+
+    * ``eager``: fp32, eager loss. The reference: what is optimised, at full precision.
+    * ``eager_precision``: eager at ``train.precision`` as resolved on this machine (e.g. the cpu
+      preset's ``auto`` = bf16 on a CPU with AMX); measured only when that is not fp32, so the gain of
+      precision and of compilation can be told apart.
+    * ``fast`` (with ``fast``): what ``undeepvo train`` runs by default: that precision and the
+      compiled loss.
 
     Returns ``{"size", "width", "pose_width", "batch_size", "precision", "eager_samples_per_s",
-    "fast_samples_per_s", "speedup", "compile_seconds", "fast_compiled"}`` (the fast entries are
-    None without ``fast``; ``fast_compiled`` is False when compilation failed and the fast step
-    fell back to eager). Rates are medians over ``repeats`` interleaved steps of each path.
+    "eager_precision_samples_per_s", "fast_samples_per_s", "speedup", "compile_speedup",
+    "compile_seconds", "fast_compiled"}``. ``precision`` is the fast path's; ``speedup`` is fast over
+    fp32 eager, ``compile_speedup`` fast over eager at the same precision. Entries that were not
+    measured are None; ``fast_compiled`` is False when compilation failed and the fast step fell
+    back to eager. Rates are medians over ``repeats`` interleaved steps of each path.
     """
     batch = random_training_batch(config)
     batch_size = config["train"]["batch_size"]
-    eager = build_train_step(config, compile=False)
-    paths = {"eager": eager}
+    precision = resolve_precision(config["train"]["precision"], "cpu")
+    paths = {"eager": build_train_step(config, compile=False, precision="fp32")}
+    if precision != "fp32":
+        paths["eager_precision"] = build_train_step(config, compile=False, precision=precision)
     compile_seconds = None
     if fast:
-        paths["fast"] = build_train_step(config, compile=True)
+        paths["fast"] = build_train_step(config, compile=True, precision=precision)
         log(f"training: compiling the fast path ({config['data']['size'][0]}x{config['data']['size'][1]}, "
-            f"batch {batch_size}; minutes on 2 cores)")
+            f"batch {batch_size}, {precision}; minutes on 2 cores)")
         paths["fast"](batch)  # the compiling call
         compile_seconds = paths["fast"].compile_seconds
         log(f"training: compiled in {compile_seconds:.0f} s")
@@ -87,16 +104,20 @@ def bench_training(config: dict, *, fast: bool = True, warmup: int = 1, repeats:
         for name, step in paths.items():
             times[name].append(_seconds(step, batch))
     rates = {name: batch_size / statistics.median(t) for name, t in times.items()}
+    same_precision = rates.get("eager_precision", rates["eager"])
     m = config["model"]
     result = {
         "size": list(config["data"]["size"]), "width": m["width"], "pose_width": m["pose_width"] or m["width"],
-        "batch_size": batch_size, "precision": config["train"]["precision"],
+        "batch_size": batch_size, "precision": precision,
         "eager_samples_per_s": rates["eager"],
+        "eager_precision_samples_per_s": rates.get("eager_precision"),
         "fast_samples_per_s": rates.get("fast"),
         "speedup": rates["fast"] / rates["eager"] if fast else None,
+        "compile_speedup": rates["fast"] / same_precision if fast else None,
         "compile_seconds": compile_seconds,
         "fast_compiled": paths["fast"].compiled if fast else None,
     }
-    log(f"training: eager {rates['eager']:.2f} samples/s" + (f", fast {rates['fast']:.2f} samples/s "
-        f"(x{result['speedup']:.2f})" if fast else ""))
+    log(f"training: eager fp32 {rates['eager']:.2f} samples/s"
+        + (f", eager {precision} {rates['eager_precision']:.2f}" if "eager_precision" in rates else "")
+        + (f", fast {rates['fast']:.2f} samples/s (x{result['speedup']:.2f})" if fast else ""))
     return result

@@ -6,6 +6,21 @@ import torch
 import torch.nn.functional as F
 
 
+def box_mean_3x3(x: torch.Tensor) -> torch.Tensor:
+    """Means over 3x3 windows, no padding: ``(B, C, H, W)`` -> ``(B, C, H - 2, W - 2)``.
+
+    Eager: one depthwise 3x3 convolution (on CPUs ~1.5x faster than avg_pool2d, forward and
+    backward). Under ``torch.compile``: the sum of 9 shifted views, which inductor fuses with the
+    rest of SSIM into one loop, where the convolution stays a separate library call (cpu preset,
+    bf16, compiled loss, 2 cores: 0.427 -> 0.393 s a training step).
+    """
+    if torch.compiler.is_compiling():
+        H, W = x.shape[-2:]
+        return sum(x[..., i : H - 2 + i, j : W - 2 + j] for i in range(3) for j in range(3)) / 9.0
+    box = torch.full((x.shape[1], 1, 3, 3), 1.0 / 9.0, dtype=x.dtype, device=x.device)
+    return F.conv2d(x, box, groups=x.shape[1])
+
+
 def ssim(x: torch.Tensor, y: torch.Tensor, c1: float = 0.01**2, c2: float = 0.03**2) -> torch.Tensor:
     """Per-pixel SSIM over 3x3 windows (Monodepth's variant: box window, reflection padding).
 
@@ -20,11 +35,8 @@ def ssim(x: torch.Tensor, y: torch.Tensor, c1: float = 0.01**2, c2: float = 0.03
     C = x.shape[1]
     x = F.pad(x, (1, 1, 1, 1), mode="reflect")
     y = F.pad(y, (1, 1, 1, 1), mode="reflect")
-    # All five local means in one depthwise 3x3 box filter: on CPUs this is ~1.5x faster than
-    # five avg_pool2d calls, forward and backward.
     stats = torch.cat([x, y, x * x, y * y, x * y], 1)
-    box = torch.full((5 * C, 1, 3, 3), 1.0 / 9.0, dtype=stats.dtype, device=stats.device)
-    mu_x, mu_y, xx, yy, xy = F.conv2d(stats, box, groups=5 * C).split(C, 1)
+    mu_x, mu_y, xx, yy, xy = box_mean_3x3(stats).split(C, 1)
     sigma_x = xx - mu_x**2
     sigma_y = yy - mu_y**2
     sigma_xy = xy - mu_x * mu_y

@@ -26,8 +26,9 @@ from undeepvo.utils.precision import autocast_context
 COMPILE_CHOICES = ("auto", True, False)
 # "auto" compiles runs of at least this many steps (or budgets of at least this many minutes):
 # below that, the minutes of compilation are not won back. Measured on 2 idle cores, cpu preset
-# (undeepvo bench): eager 5.95, compiled 7.33 samples/s (0.126 s saved a step at batch 4) after
-# 176 s of compiling (265 s inside a training run): even after ~1,400-2,100 steps, or ~24 minutes.
+# (undeepvo bench): fp32 eager 5.95, compiled 7.33 samples/s (0.126 s saved a step at batch 4)
+# after 176 s of compiling (265 s inside a training run): even after ~1,400-2,100 steps, or ~24
+# minutes. bf16 on an AMX CPU: eager 0.514, compiled 0.393 s a step after ~225 s: even at ~1,900.
 AUTO_COMPILE_MIN_STEPS = 3000
 AUTO_COMPILE_MIN_MINUTES = 30.0
 

@@ -29,7 +29,7 @@ from undeepvo.training.interrupt import StopSignals, interrupted
 from undeepvo.training.run_folder import check_run_folder, clear_run_folder, with_absolute_paths
 from undeepvo.training.sampler import ResumableDistributedSampler
 from undeepvo.training.step import TrainStep, should_compile
-from undeepvo.utils.precision import check_precision
+from undeepvo.utils.precision import resolve_precision
 from undeepvo.utils.progress import Progress
 
 
@@ -157,7 +157,8 @@ class Trainer:
         self.show_progress = progress and self.dist.is_main
         if self.tcfg["threads"]:
             torch.set_num_threads(int(self.tcfg["threads"]))
-        check_precision(self.tcfg["precision"], self.dist.device.type, "train.precision")
+        # "auto" resolves on this machine; summary.json and the log say what it became.
+        self.precision = resolve_precision(self.tcfg["precision"], self.dist.device.type)
         self.step, self.epoch, self.epoch_step, self.bad_steps = 0, 0, 0, 0
         self.total_steps: int | None = None
         self.last_val: dict = {}
@@ -241,7 +242,7 @@ class Trainer:
             self.optimizer,
             lambda step: step_lr_factor(step, self.total_steps, self.tcfg["lr_halvings_every"]) if self.total_steps else 1.0,
         )
-        self.scaler = torch.amp.GradScaler(dev.type, enabled=self.tcfg["precision"] == "fp16")
+        self.scaler = torch.amp.GradScaler(dev.type, enabled=self.precision == "fp16")
         self._build_step(compile=False)  # run() compiles once it knows the run's length
 
     def _restore(self, payload: dict) -> None:
@@ -299,7 +300,7 @@ class Trainer:
 
     def _build_step(self, compile: bool) -> None:
         self.step_fn = TrainStep(
-            self.ddp, self.model, self.loss_fn, self.optimizer, self.scaler, precision=self.tcfg["precision"],
+            self.ddp, self.model, self.loss_fn, self.optimizer, self.scaler, precision=self.precision,
             dist=self.dist, grad_clip=self.tcfg["grad_clip"], compile=compile,
         )
 
@@ -425,6 +426,7 @@ class Trainer:
             "epoch": self.epoch,
             "seconds": seconds,
             "samples_per_s": samples / seconds if seconds > 0 else 0.0,
+            "precision": self.precision,
             "compiled": self.step_fn.compiled,
             "compile_seconds": self.step_fn.compile_seconds,
             "val": self.last_val,
