@@ -88,28 +88,28 @@ def main(argv=None) -> int:
         run(["train", "--data", str(data), "--preset", "cpu", "--out", str(run_dir), "--minutes", str(args.minutes),
              "--no-progress", *[a for s in sets for a in ("--set", s)]], log)
     depth = {}
-    odom = score_odometry(out, data, run_dir, args.test, log, "", depth)
+    odom = score_odometry(out, data, run_dir, args.test, log, depth=depth)
     report = summarise(odom, depth, args, log, run_dir, "pose network alone")
     if args.refine:
-        refined = score_odometry(out, data, run_dir, args.test, log, "_refined")
+        refined = score_odometry(out, data, run_dir, args.test, log, refine=True)
         report += "\n" + summarise(refined, depth, args, log, run_dir, "refined at test time (infer --refine)")
     (out / "acceptance.md").write_text(report)
     print(report)
     return 0
 
 
-def score_odometry(out: Path, data: Path, run_dir: Path, test: list[str], log: list[str], suffix: str,
+def score_odometry(out: Path, data: Path, run_dir: Path, test: list[str], log: list[str], refine: bool = False,
                    depth: dict | None = None) -> dict:
-    """``undeepvo infer`` on each held-out sequence (``--refine`` when ``suffix`` is ``"_refined"``),
-    then ``eval odom`` with no alignment into ``OUT/odom{suffix}.json``, which is returned. With a
+    """``undeepvo infer`` (``--refine`` with ``refine``) on each held-out sequence, then ``eval odom``
+    with no alignment into ``OUT/odom.json`` (``odom_refined.json``), which is returned. With a
     ``depth`` dict, the depth maps are written and scored too (``depth[seq]``: the metrics)."""
+    suffix = "_refined" if refine else ""
     est = out / f"est{suffix}"
     est.mkdir(exist_ok=True)
-    refine = ["--refine"] if suffix == "_refined" else []
     for seq in test:
         infer_dir = out / f"infer{suffix}" / seq
         run(["infer", str(data / "sequences" / seq), "--checkpoint", str(run_dir / "checkpoints" / "last.pt"),
-             "--out", str(infer_dir), *refine, *([] if depth is not None else ["--no-depth"])], log)
+             "--out", str(infer_dir), *(["--refine"] if refine else []), *([] if depth is not None else ["--no-depth"])], log)
         (est / f"{seq}.txt").write_text((infer_dir / "poses.txt").read_text())
         if depth is not None:
             run(["eval", "depth", "--gt", str(data / "sequences" / seq / "depth_2"), "--pred", str(infer_dir / "depth"),

@@ -153,3 +153,46 @@ def test_analytic_jacobian_agrees_with_finite_differences(turning_pairs, backwar
         # Measured: correlation 0.985-0.994, slope 1.02-1.07 (central-difference image gradients
         # against the bilinear interpolant).
         assert both.sum() > 1000 and corr > 0.95 and 0.9 < slope < 1.15, f"column {j}: correlation {corr:.3f}, slope {slope:.3f}"
+
+
+def test_refined_engine_computes_each_frames_depth_once_when_streaming(turning_pairs):
+    """Odometry.step hands the engine one pair at a time; the frame the previous call ended with
+    must not go through the depth network again, and the poses must not change for it."""
+    from undeepvo.inference.engine import Engine
+    from undeepvo.inference.odometry import infer_frames
+    from undeepvo.inference.refine import RefinedEngine
+
+    camera = Camera(0.58 * 256, 0.58 * 256, 127.5, 39.5, 256, 80)
+
+    class StubEngine(Engine):  # exact depth of the rendered frames; counts what is asked of it
+        size, train_camera, device, precision = (256, 80), camera, torch.device("cpu"), "fp32"
+
+        def __init__(self):
+            self.depth_frames = 0
+
+        def depth(self, frames, camera=None):
+            self.depth_frames += len(frames)
+            out = []
+            for f in frames:
+                match = [i for i, im in enumerate(frames_all) if torch.equal(im, f)]
+                out.append(depths_all[match[0]])
+            return torch.stack(out)
+
+        def pose_vectors(self, frames_k, frames_k1, camera=None):
+            return torch.zeros(len(frames_k), 6)
+
+    frames_all = torch.cat([turning_pairs["image_k"][:1], turning_pairs["image_k1"][:1]])
+    depths_all = torch.cat([turning_pairs["depth_k"][:1], turning_pairs["depth_k1"][:1]])
+    frames_all = torch.cat([frames_all, frames_all.flip(-1)])  # a 4-frame "stream"
+    depths_all = torch.cat([depths_all, depths_all.flip(-1)])
+
+    streamed = RefinedEngine(StubEngine())
+    poses = []
+    for i in range(1, len(frames_all)):
+        relative, depth = infer_frames(streamed, frames_all[i : i + 1], frames_all[i - 1 : i], camera)
+        poses.append(relative[0])
+        torch.testing.assert_close(torch.from_numpy(depth), depths_all[i].float(), rtol=0, atol=0)
+    assert streamed.base.depth_frames == len(frames_all)  # 4 frames, 4 depth passes (was 3 a step)
+    for i in range(1, len(frames_all)):  # the same pose as from an engine that saw nothing before
+        fresh = RefinedEngine(StubEngine()).relative_poses(frames_all[i - 1 : i], frames_all[i : i + 1], camera)[0]
+        np.testing.assert_allclose(poses[i - 1], fresh, rtol=0, atol=1e-9)

@@ -176,12 +176,14 @@ def refine_pose(image_k: torch.Tensor, image_k1: torch.Tensor, depth_k: torch.Te
         raise ValueError(f"K must be (B, 3, 3) and pose_init (B, 6), got {tuple(K.shape)}, {tuple(pose_init.shape)}")
     T = invert_se3(pose_vec_to_matrix(pose_init.detach().float()))  # T_k1_k, refined in place
     huber = settings.huber
+    image_k, image_k1, depth_k, K = image_k.float(), image_k1.float(), depth_k.float(), K.float()
+    depth_k1 = depth_k1.float() if depth_k1 is not None else None
     with torch.no_grad():
         for level in settings.levels:
-            points, target, source, usable, K_s = _level_inputs(image_k.float(), image_k1.float(), depth_k.float(), K.float(), level, settings.max_depth)
+            points, target, source, usable, K_s = _level_inputs(image_k, image_k1, depth_k, K, level, settings.max_depth)
             directions = [(points, target, source, usable)]
             if depth_k1 is not None:
-                *back, _ = _level_inputs(image_k1.float(), image_k.float(), depth_k1.float(), K.float(), level, settings.max_depth)
+                *back, _ = _level_inputs(image_k1, image_k, depth_k1, K, level, settings.max_depth)
                 directions.append(tuple(back))
             damping = torch.full((B,), 1e-3, device=T.device)
             r, J, valid = _evaluate(T, directions, K_s)
@@ -239,14 +241,24 @@ class RefinedEngine(Engine):
                 return depth[-n:]
         return self.base.depth(frames, camera)
 
+    def _depth_after_last(self, frames, camera: Camera | None):
+        """Depth of ``frames``; the first one's is reused if the last call's frames ended with it."""
+        if self._last_depth is not None:
+            seen, seen_camera, depth = self._last_depth
+            if seen_camera == camera and torch.equal(seen[-1], frames[0]):
+                return torch.cat([depth[-1:], self.base.depth(frames[1:], camera)])
+        return self.base.depth(frames, camera)
+
     def pose_vectors(self, frames_k, frames_k1, camera: Camera | None = None):
         device = self.device  # refine where the networks run (CUDA when they do)
         init = self.base.pose_vectors(frames_k, frames_k1, camera).float().to(device)
         n = len(frames_k)
-        if n > 1 and torch.equal(frames_k[1:], frames_k1[:-1]):
-            # Consecutive pairs of one run of frames (what inference passes): each depth once.
+        if n == 1 or torch.equal(frames_k[1:], frames_k1[:-1]):
+            # Consecutive pairs of one run of frames (what inference passes): each depth once, and
+            # the first frame's from the previous call when it ended there (the streaming API, and
+            # the boundary between two batches of a sequence).
             frames = torch.cat([frames_k, frames_k1[-1:]])
-            depth = self.base.depth(frames, camera)
+            depth = self._depth_after_last(frames, camera)
             self._last_depth = (frames, camera, depth)
             depth_k, depth_k1 = depth[:-1].float().to(device), depth[1:].float().to(device)
         else:

@@ -157,7 +157,7 @@ class Trainer:
         self.show_progress = progress and self.dist.is_main
         if self.tcfg["threads"]:
             torch.set_num_threads(int(self.tcfg["threads"]))
-        # "auto" resolves on this machine; summary.json and the log say what it became.
+        # "auto" resolves on this machine; summary.json records what it became.
         self.precision = resolve_precision(self.tcfg["precision"], self.dist.device.type)
         self.step, self.epoch, self.epoch_step, self.bad_steps = 0, 0, 0, 0
         self.total_steps: int | None = None
