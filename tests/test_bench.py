@@ -12,8 +12,10 @@ import re
 from pathlib import Path
 
 import pytest
+import torch
 
 from undeepvo.bench import (
+    AOTI_VARIANT,
     FAST_VARIANT,
     INT8_VARIANT,
     ONNX_VARIANT,
@@ -40,10 +42,12 @@ def assert_model_report(report: dict, batch: int):
     for key in ("pose_hz", "depth_hz", "full_hz", "peak_rss_mb"):
         assert positive_finite(report[key]), (key, report[key])
     names = {(v["variant"], v["batch"]) for v in report["variants"]}
-    # bf16 is skipped, with its reason, on CPUs without bf16 kernels (AVX2), where it takes minutes a call.
-    skipped = set(report["skipped"])
+    # bf16 is skipped, with its reason, on CPUs without bf16 kernels (AVX2), where it takes minutes a
+    # call; the compiled variant under --quick, where compiling would take most of the time.
+    skipped = set(report["skipped"]) - {AOTI_VARIANT}
+    assert report["skipped"][AOTI_VARIANT].startswith("--quick")
     assert skipped <= {name for name, (precision, _) in TORCH_VARIANTS.items() if precision == "bf16"}
-    assert all("no bf16 kernels" in reason for reason in report["skipped"].values())
+    assert all("no bf16 kernels" in report["skipped"][name] for name in skipped)
     expected = {(name, b) for name in [*TORCH_VARIANTS, ONNX_VARIANT, INT8_VARIANT] if name not in skipped for b in (1, batch)}
     assert names == expected | {(FAST_VARIANT, 1)}  # the fast path streams single frames
     for v in report["variants"]:
@@ -105,6 +109,23 @@ def test_bench_of_a_checkpoint_uses_its_model(tiny_checkpoint):
     assert result["model"]["size"] == [64, 32] and result["model"]["width"] == 0.125
     assert "comparison" not in result and "training" not in result
     assert positive_finite(result["peak_rss_mb"])
+
+
+def test_compiled_variant_times_what_export_aoti_writes(tmp_path):
+    # The bench's compiled variant (skipped under --quick): both batch sizes timed, the packages
+    # kept for the memory probe, which loads them in a fresh process.
+    from undeepvo.bench.inference import bench_aoti_variant
+    from undeepvo.bench.memory import peak_rss_mb
+
+    torch.manual_seed(0)
+    depth_net, pose_net = DepthNet((64, 32), width=0.125).eval(), PoseNet((64, 32), width=0.125).eval()
+    result = bench_aoti_variant(depth_net, pose_net, [1, 2], Timing.quick(), tmp_path)
+    assert [v["batch"] for v in result["variants"]] == [1, 2]
+    for v in result["variants"]:
+        assert v["variant"] == AOTI_VARIANT and v["backend"] == "aoti" and v["precision"] == result["compiled"]["precision"]
+        assert all(positive_finite(v[k]) for k in ("pose_hz", "depth_hz", "full_hz"))
+    spec = {"backend": "aoti", "threads": 1, **result["paths"], "size": [64, 32], "iterations": 2}
+    assert positive_finite(peak_rss_mb(spec))
 
 
 def test_bench_refuses_a_size_the_checkpoint_was_not_trained_at(tiny_checkpoint):

@@ -246,7 +246,7 @@ def test_load_engine_refuses_cuda_and_bf16_for_an_export(fast_export):
     out, _ = fast_export
     with pytest.raises(ConfigError, match="runs on the CPU"):
         load_engine(out, device="cuda")
-    with pytest.raises(ConfigError, match="export folder's fast path is int8"):
+    with pytest.raises(ConfigError, match="export folder's arithmetic is fixed when it is written"):
         load_engine(out, precision="bf16")
 
 

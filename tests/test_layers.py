@@ -27,6 +27,7 @@ LAYERS = [
     {"training"},  # validation runs inference and scores it with evaluation
     {"export"},
     {"export_quantize"},  # the int8 fast path, written beside an fp32 export
+    {"export_compiled"},  # the AOTInductor packages; checked like the fast path (synthetic frames)
     {"bench"},  # times training steps, exports, inference
     {"cli"},
 ]

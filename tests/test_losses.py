@@ -241,3 +241,37 @@ def test_box_mean_both_forms_equal_avg_pool_with_gradients(monkeypatch, compilin
     torch.testing.assert_close(out, ref, rtol=0, atol=1e-12)
     g = torch.randn_like(ref)
     torch.testing.assert_close(torch.autograd.grad(out, x, g)[0], torch.autograd.grad(ref, x, g)[0], rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("space", ["depth", "disparity"])
+def test_smoothness_is_scale_free_in_either_space(scene, space):
+    d = scene["d_left_k"].clamp(max=80)
+    base = float(edge_aware_smoothness(d, scene["left_k"], space))
+    assert float(edge_aware_smoothness(d * 3, scene["left_k"], space)) == pytest.approx(base, rel=1e-5)
+    noisy = d * (1 + 0.1 * torch.randn(d.shape, generator=torch.Generator().manual_seed(0)))
+    assert float(edge_aware_smoothness(noisy, scene["left_k"], space)) > base * 1.5
+
+
+def test_disparity_smoothness_barely_pulls_on_far_depth():
+    # A ground plane seen from 1.65 m: depth grows from 5 m at the bottom row to 60 m near the
+    # horizon. First-order L1 smoothness of a monotone column only sees its two ends, so compare
+    # the gradient at the far end with the one at the near end. In depth space the far end is
+    # pulled (towards the camera) about half as hard as the near end; in disparity space about
+    # (5/60)**2 as hard, so the photometric loss alone decides far depth.
+    rows = torch.linspace(1 / 5.0, 1 / 60.0, 12, dtype=torch.float64)  # disparity is linear in the row
+    depth = (1 / rows).flip(0).view(1, 1, 12, 1).repeat(1, 1, 1, 4).requires_grad_(True)
+    image = torch.full((1, 3, 12, 4), 0.5, dtype=torch.float64)
+    ratios = {}
+    for space in ("depth", "disparity"):
+        (grad,) = torch.autograd.grad(edge_aware_smoothness(depth, image, space), depth)
+        far, near = grad[0, 0, 0].abs().mean(), grad[0, 0, -1].abs().mean()
+        ratios[space] = float(far / near)
+        if space == "depth":
+            assert float(grad[0, 0, 0].mean()) > 0  # descent shortens the far end
+    assert ratios["depth"] > 0.3  # 0.54
+    assert ratios["disparity"] < 0.05  # 0.009
+
+
+def test_smoothness_space_is_checked(scene):
+    with pytest.raises(ValueError, match="disparity"):
+        edge_aware_smoothness(scene["d_left_k"], scene["left_k"], "inverse")

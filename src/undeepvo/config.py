@@ -85,7 +85,11 @@ DEFAULT_CONFIG: dict = {
         "temporal_photometric": 1.0,  # frames k <-> k+1, both directions
         "geometric_registration": 0.1,  # 3D point registration, both directions
         "relative_registration": True,  # residual / mean z (False: metres, as printed in the paper)
-        "smoothness": 0.001,  # edge-aware smoothness of mean-normalised depth, / 2**scale
+        "smoothness": 0.001,  # edge-aware smoothness, / 2**scale
+        # What the smoothness term smooths (losses/terms.py): mean-normalised "depth" or "disparity"
+        # (Monodepth2). Measured on the cpu preset (2,000 steps, world seed 0, held-out 09 / 10): Abs Rel
+        # 0.149 / 0.148 in depth, 0.149 / 0.149 in disparity, and the 40-80 m band 24 % too near in both.
+        "smoothness_space": "depth",
         "temporal_both_sides": True,  # temporal terms on the right sequence too
     },
     "train": {
@@ -368,6 +372,7 @@ SCHEMA: dict[str, dict[str, Value]] = {
         "geometric_registration": _WEIGHT,
         "relative_registration": _BOOL,
         "smoothness": _WEIGHT,
+        "smoothness_space": _choice("depth", "disparity"),
         "temporal_both_sides": _BOOL,
     },
     "train": {

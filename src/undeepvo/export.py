@@ -1,4 +1,5 @@
-"""Deployable exports of the two networks: ONNX (for ONNX Runtime) and TorchScript.
+"""Deployable exports of the two networks: ONNX (for ONNX Runtime) and TorchScript (and, in
+:mod:`undeepvo.export_compiled`, AOTInductor packages).
 
 An export folder holds
 
@@ -9,7 +10,10 @@ An export folder holds
 * ``export.json``: the manifest (input size, training intrinsics, conventions, units);
 * after ``undeepvo export --fast`` (ONNX only), the fast path: ``pose_int8.onnx`` and ``depth_int8.onnx``
   (:mod:`undeepvo.export_quantize`), described in the manifest's ``"fast"`` section, run by
-  :class:`~undeepvo.inference.onnx_runtime.FastModels`.
+  :class:`~undeepvo.inference.onnx_runtime.FastModels`;
+* with ``--format aoti`` instead of ONNX: ``pose.pt2`` and ``depth.pt2``, both networks compiled
+  ahead of time for this CPU and torch (:mod:`undeepvo.export_compiled`, the manifest's
+  ``"compiled"`` section), run by :class:`~undeepvo.inference.compiled.AotiModels`.
 
 Images are RGB float32 in [0, 1], NCHW. The batch dimension is dynamic; ``H`` and ``W`` are fixed
 to the size the networks were trained at, because the pose network's fully connected layers and
@@ -54,7 +58,7 @@ from undeepvo.inference.onnx_runtime import (  # noqa: F401  (re-exported: the r
 )
 
 FORMATS = ("onnx", "torchscript")
-SUFFIX = {"onnx": ".onnx", "torchscript": ".pt"}
+SUFFIX = {"onnx": ".onnx", "torchscript": ".pt", "aoti": ".pt2"}  # aoti: written by undeepvo.export_compiled
 MANIFEST_VERSION = 1
 POSE_CONVENTION = "(tx,ty,tz,rx,ry,rz), T_k_k1, R = Rz Ry Rx"
 FOCAL_NOTE = (
@@ -361,6 +365,10 @@ def load_exported(export_dir, threads: int | None = None) -> ExportedModels:
         return OnnxModels.from_dir(export_dir, threads)
     if manifest.get("backend") == "torchscript":
         return TorchScriptModels.from_dir(export_dir)
+    if manifest.get("backend") == "aoti":
+        from undeepvo.inference.compiled import AotiModels
+
+        return AotiModels.from_dir(export_dir)
     raise CheckpointError(f"{Path(export_dir) / MANIFEST}: unknown backend {manifest.get('backend')!r}")
 
 

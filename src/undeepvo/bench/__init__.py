@@ -40,7 +40,7 @@ from pathlib import Path
 import torch
 
 from undeepvo.bench.inference import (
-    FAST_VARIANT, INT8_VARIANT, ONNX_VARIANT, TORCH_VARIANTS, bench_model, count_flops, int8_matmul_peak_gops, native_bf16,
+    AOTI_VARIANT, FAST_VARIANT, INT8_VARIANT, ONNX_VARIANT, TORCH_VARIANTS, bench_model, count_flops, int8_matmul_peak_gops, native_bf16,
 )
 from undeepvo.bench.memory import peak_rss_mb
 from undeepvo.bench.report import TARGETS, format_bench_table, targets_met
@@ -50,7 +50,7 @@ from undeepvo.config import DEFAULT_SIZE, PRESETS, parse_size, resolve_config
 from undeepvo.errors import ConfigError
 
 __all__ = [
-    "FAST_VARIANT", "INT8_VARIANT", "ONNX_VARIANT", "TARGETS", "TORCH_VARIANTS", "Timing", "bench_model", "bench_training", "count_flops",
+    "AOTI_VARIANT", "FAST_VARIANT", "INT8_VARIANT", "ONNX_VARIANT", "TARGETS", "TORCH_VARIANTS", "Timing", "bench_model", "bench_training", "count_flops",
     "format_bench_table", "machine_info", "matmul_peak_gflops", "parse_size", "peak_rss_mb",
     "random_training_batch", "run_bench", "seconds_per_call",
 ]

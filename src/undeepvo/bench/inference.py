@@ -3,6 +3,9 @@
 Variants (each at batch 1 and batched unless said otherwise):
 
 * the PyTorch ones of :data:`TORCH_VARIANTS` (eager);
+* ``aoti``: both networks compiled ahead of time by TorchInductor with frozen weights, as
+  ``undeepvo export --format aoti`` writes them (bf16 where the CPU computes it natively, else
+  fp32; :mod:`undeepvo.export_compiled`). Compiling takes a minute or more, so ``--quick`` skips it;
 * ``onnxruntime``: the fp32 export, one session per network with its own 2-thread pool (ORT's default setup);
 * ``onnx-int8``: the fast path's int8 networks (:mod:`undeepvo.export_quantize`, calibrated on a
   synthetic drive) used one call at a time: the pose network's two mirror passes on the two
@@ -41,6 +44,7 @@ TORCH_VARIANTS = {
 ONNX_VARIANT = "onnxruntime"
 INT8_VARIANT = "onnx-int8"
 FAST_VARIANT = "fast"
+AOTI_VARIANT = "aoti"
 STREAM_FRAMES_PER_WORKER = 4  # frames per timed stream call: the pipeline's fill and drain stay small
 
 
@@ -95,8 +99,8 @@ def bench_torch_variant(depth_net, pose_net, batch: int, precision: str, channel
 
 
 def bench_onnx_variant(models, batch: int, timing: Timing) -> dict:
-    """:func:`measure_rates` of exported models called one at a time (:class:`~undeepvo.export.OnnxModels`
-    or :class:`~undeepvo.inference.onnx_runtime.FastModels`)."""
+    """:func:`measure_rates` of exported models called one at a time (:class:`~undeepvo.export.OnnxModels`,
+    :class:`~undeepvo.inference.onnx_runtime.FastModels` or :class:`~undeepvo.inference.compiled.AotiModels`)."""
     frame_k, frame_k1 = (x.numpy() for x in random_frames(batch, models.size))
     return measure_rates(lambda: models.pose(frame_k, frame_k1), lambda: models.depth(frame_k1), batch, timing)
 
@@ -197,6 +201,15 @@ def bench_variants(depth_net, pose_net, batches, timing: Timing, threads: int, e
             log(rates_line(variants[-1]))
     if export_dir is None:
         return variants, skipped, None
+    aoti = None
+    if timing.max_iterations <= 1:
+        skipped[AOTI_VARIANT] = "--quick: compiling the networks takes minutes"
+    else:
+        try:
+            aoti = bench_aoti_variant(depth_net, pose_net, batches, timing, export_dir, log)
+            variants.extend(aoti["variants"])
+        except UndeepvoError as exc:
+            skipped[AOTI_VARIANT] = str(exc)
     try:
         from undeepvo.export import OnnxModels, export_onnx
 
@@ -205,6 +218,8 @@ def bench_variants(depth_net, pose_net, batches, timing: Timing, threads: int, e
     except (ImportError, UndeepvoError) as exc:
         skipped[ONNX_VARIANT] = f"{type(exc).__name__}: {exc}"
         return variants, skipped, None
+    if aoti is not None:
+        onnx_paths["aoti"] = aoti["paths"]
     for b in batches:
         rates = bench_onnx_variant(models, b, timing)
         variants.append({"variant": ONNX_VARIANT, "backend": "onnxruntime", "precision": "fp32", "channels_last": False, **rates})
@@ -225,6 +240,29 @@ def bench_variants(depth_net, pose_net, batches, timing: Timing, threads: int, e
     log(rates_line(variants[-1]) + f", latency {variants[-1]['latency_ms']:.1f} ms")
     fast["models"].close()
     return variants, skipped, onnx_paths
+
+
+def bench_aoti_variant(depth_net, pose_net, batches, timing: Timing, export_dir, log=lambda message: None) -> dict:
+    """Compile both networks as ``undeepvo export --format aoti`` does (into ``export_dir/aoti``) and
+    time them at each batch size. Returns ``{"variants": [rate dicts], "paths": {"pose", "depth"},
+    "compiled": the manifest section}``; raises :class:`UndeepvoError` when compiling fails."""
+    from pathlib import Path
+
+    from undeepvo.export_compiled import export_compiled
+    from undeepvo.inference.compiled import AotiModels
+
+    folder = Path(export_dir) / "aoti"
+    compiled = export_compiled(depth_net, pose_net, folder, "auto", log=lambda message: log(f"aoti: {message}"))
+    log(f"aoti: compiled in {sum(compiled['compile_seconds'].values()):.0f} s ({compiled['precision']})")
+    paths = {"pose": str(folder / "pose.pt2"), "depth": str(folder / "depth.pt2")}
+    models = AotiModels(paths["pose"], paths["depth"], depth_net.size, {"compiled": compiled})
+    variants = []
+    for b in batches:
+        rates = bench_onnx_variant(models, b, timing)
+        variants.append({"variant": AOTI_VARIANT, "backend": "aoti", "precision": compiled["precision"], "channels_last": False,
+                         "compile_seconds": compiled["compile_seconds"], **rates})
+        log(rates_line(variants[-1]))
+    return {"variants": variants, "paths": paths, "compiled": compiled}
 
 
 def export_fast_models(depth_net, pose_net, export_dir, workers: int, quick: bool = False, log=lambda message: None) -> dict:

@@ -9,9 +9,10 @@ The peak is the kernel's high-water mark of this process's own memory map (VmHWM
 child of a large process reports at least the parent's RSS (measured: a 10 MB child of a 425 MB
 parent reads 425 MB). ``ru_maxrss`` is only the fallback where /proc does not exist.
 
-Spec keys: ``backend`` ("none": a bare interpreter, "torch", "onnxruntime" or "fast"), ``threads``,
+Spec keys: ``backend`` ("none": a bare interpreter, "torch", "onnxruntime", "aoti" or "fast"), ``threads``,
 ``size`` ``[W, H]``, ``iterations``; for torch ``checkpoint`` or ``config``, ``precision``,
-``channels_last``; for onnxruntime the ``pose`` and ``depth`` model files; for fast (the int8
+``channels_last``; for onnxruntime and aoti (the compiled packages of ``undeepvo export --format
+aoti``) the ``pose`` and ``depth`` model files; for fast (the int8
 fast path, :class:`undeepvo.inference.onnx_runtime.FastModels`, which imports neither torch nor
 the package's torch modules) also ``mirror_signs``, ``workers`` and ``mode`` ("calls": pose and
 depth one call at a time; "stream": frames in flight, as ``Odometry.stream``).
@@ -102,7 +103,22 @@ def run_fast(spec: dict) -> None:
     models.close()
 
 
-BACKENDS = {"none": lambda spec: None, "torch": run_torch, "onnxruntime": run_onnxruntime, "fast": run_fast}
+def run_aoti(spec: dict) -> None:
+    import torch
+    import torch._inductor
+
+    torch.set_num_threads(spec["threads"])
+    pose = torch._inductor.aoti_load_package(spec["pose"])
+    depth = torch._inductor.aoti_load_package(spec["depth"])
+    W, H = spec["size"]
+    frame_k, frame_k1 = torch.rand(1, 3, H, W), torch.rand(1, 3, H, W)
+    with torch.inference_mode():
+        for _ in range(spec["iterations"]):
+            pose(frame_k, frame_k1)
+            depth(frame_k1)
+
+
+BACKENDS = {"none": lambda spec: None, "torch": run_torch, "onnxruntime": run_onnxruntime, "fast": run_fast, "aoti": run_aoti}
 
 
 def main(argv: list[str]) -> int:

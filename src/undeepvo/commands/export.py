@@ -7,6 +7,11 @@ and prints the largest difference from PyTorch, so a broken export is noticed at
 calibrated on ``--calibration`` frames (default: a short synthetic drive); with ``--accuracy SEQ``
 it scores the fast path against fp32 PyTorch on a held-out sequence and stores the table in the
 manifest. The folder then serves ``undeepvo infer --checkpoint DIR`` and ``Odometry(DIR, camera)``.
+
+``--format aoti`` compiles both networks ahead of time with TorchInductor (:mod:`undeepvo.export_compiled`;
+bf16 on a CPU with native bf16 unless ``--precision fp32``); that folder serves ``infer`` and
+``Odometry`` the same way, on the torch version and CPU kind it was built on. ``--accuracy SEQ``
+scores it against fp32 PyTorch too.
 """
 
 from __future__ import annotations
@@ -19,11 +24,15 @@ def add_parser(subparsers) -> None:
             "Write DIR/pose.{onnx,pt} ((frame_k, frame_k1) -> (B, 6) pose T_k_k1), DIR/depth.{onnx,pt} "
             "(image -> (B, 1, H, W) metres) and DIR/export.json (input size, training intrinsics, conventions). "
             "With --fast also DIR/pose_int8.onnx and DIR/depth_int8.onnx: the fast CPU path that "
-            "`undeepvo infer --checkpoint DIR` runs."
+            "`undeepvo infer --checkpoint DIR` runs. --format aoti writes DIR/pose.pt2 and DIR/depth.pt2 instead: both "
+            "networks compiled ahead of time by TorchInductor for this CPU and torch, which infer runs the same way."
         ),
     )
     parser.add_argument("--checkpoint", required=True, help="undeepvo checkpoint (e.g. RUN/checkpoints/last.pt)")
-    parser.add_argument("--format", choices=("onnx", "torchscript"), default="onnx", help="default: onnx")
+    parser.add_argument("--format", choices=("onnx", "torchscript", "aoti"), default="onnx",
+                        help="default: onnx; aoti: compiled for this CPU by AOTInductor (needs a C++ compiler)")
+    parser.add_argument("--precision", choices=("auto", "fp32", "bf16"),
+                        help="arithmetic of --format aoti (default auto: bf16 where the CPU computes it natively)")
     parser.add_argument("--out", required=True, metavar="DIR",
                         help="output folder: new, empty, or an earlier export (replaced once the new one is complete)")
     parser.add_argument("--opset", type=int, help="ONNX opset version (default: torch's default)")
@@ -36,7 +45,7 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--calibration-frames", type=int, metavar="N", help="consecutive pairs used for calibration (default 16)")
     parser.add_argument("--accuracy", metavar="SEQUENCE_FOLDER",
                         help="held-out sequence with ground truth (DATA/sequences/NN with depth_2/, DATA/poses/NN.txt): "
-                        "score the fast path against fp32 PyTorch and store the table in export.json")
+                        "score the fast path (or the aoti export) against fp32 PyTorch and store the table in export.json")
     parser.set_defaults(func=run)
 
 
@@ -45,7 +54,7 @@ def is_export_folder(folder) -> bool:
     from undeepvo.export import MANIFEST
     from undeepvo.utils.paths import has_entry, only_entries
 
-    return has_entry(MANIFEST)(folder) and only_entries(r"(pose|depth)(_branch)?(_int8)?\.(onnx|pt)(\.data)?", MANIFEST)(folder)
+    return has_entry(MANIFEST)(folder) and only_entries(r"(pose|depth)(_branch)?(_int8)?\.(onnx|pt|pt2)(\.data)?", MANIFEST)(folder)
 
 
 def run(args) -> int:
@@ -54,9 +63,11 @@ def run(args) -> int:
     from undeepvo.utils.paths import check_output_folder, staged_folder
 
     fast_only = [flag for flag, given in (("--calibration", args.calibration), ("--calibration-frames", args.calibration_frames),
-                                          ("--accuracy", args.accuracy)) if given is not None]
+                                          ("--accuracy", None if args.format == "aoti" else args.accuracy)) if given is not None]
     if fast_only and not args.fast:
         raise ConfigError(f"{', '.join(fast_only)} apply to the fast path: add --fast")
+    if args.precision is not None and args.format != "aoti":
+        raise ConfigError("--precision applies to --format aoti (the onnx and torchscript exports are fp32)")
     check_output_folder(args.out, "--out", inputs={"--checkpoint": args.checkpoint, "--calibration": args.calibration,
                                                    "--accuracy": args.accuracy},
                         ours=is_export_folder, staged=True, what="an earlier `undeepvo export` folder (export.json)")
@@ -69,6 +80,11 @@ def run(args) -> int:
             manifest = export_fast_checkpoint(args.checkpoint, stage, args.opset, verify=not args.no_verify,
                                               calibration=args.calibration, calibration_frames=args.calibration_frames,
                                               accuracy_sequence=args.accuracy)
+        elif args.format == "aoti":
+            from undeepvo.export_compiled import export_compiled_checkpoint
+
+            manifest = export_compiled_checkpoint(args.checkpoint, stage, args.precision or "auto", verify=not args.no_verify,
+                                                  accuracy_sequence=args.accuracy, log=print)
         else:
             manifest = export_checkpoint(args.checkpoint, stage, args.format, args.opset, verify=not args.no_verify)
     W, H = manifest["input"]["width"], manifest["input"]["height"]
@@ -81,6 +97,14 @@ def run(args) -> int:
             f"check against PyTorch: max |pose diff| = {check['pose_max_abs_diff']:.2e}, "
             f"max |depth diff| = {check['depth_max_abs_diff']:.2e} m"
         )
+    compiled = manifest.get("compiled")
+    if compiled:
+        print(f"compiled: {compiled['precision']} for {compiled['cpu_capability']} CPUs and torch {compiled['torch']}, "
+              f"batch {compiled['max_batch']} a call (compiling took {sum(compiled['compile_seconds'].values()):.0f} s)")
+        if "accuracy" in compiled:
+            from undeepvo.evaluation.fast_path import format_accuracy_table
+
+            print(format_accuracy_table(compiled["accuracy"]))
     fast = manifest.get("fast")
     if fast:
         print(f"fast path: depth {fast['depth']['precision']}, pose {fast['pose']['precision']} "

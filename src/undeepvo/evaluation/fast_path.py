@@ -69,7 +69,7 @@ def accuracy_table(reference: Engine, fast: Engine, sequence, max_frames: int | 
 
 def format_accuracy_table(result: dict) -> str:
     """The readable table of :func:`accuracy_table`."""
-    rows = [f"accuracy on {result['sequence']} ({result['frames']} frames): fp32 PyTorch vs the int8 fast path",
+    rows = [f"accuracy on {result['sequence']} ({result['frames']} frames): fp32 PyTorch vs {result.get('fast_name', 'the int8 fast path')}",
             f"  {'':<10}{'Abs Rel':>10}{'d<1.25':>10}{'t_rel %':>10}{'r_rel':>10}{'ATE sim3 m':>12}"]
     def f(value, spec: str) -> str:  # NaN or None (a drive under 100 m has no t_rel): n/a
         return "n/a" if value is None or not np.isfinite(value) else format(value, spec)

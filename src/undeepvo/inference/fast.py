@@ -1,7 +1,9 @@
-"""The fast path as an inference engine, and its agreement with the fp32 PyTorch model.
+"""The fast paths as an inference engine, and their agreement with the fp32 PyTorch model.
 
-:class:`FastEngine` runs the int8 networks of an ``undeepvo export --fast`` folder
-(:class:`~undeepvo.inference.onnx_runtime.FastModels`) behind the interface of
+:class:`FastEngine` runs the networks of an export folder, either the int8 networks of
+``undeepvo export --fast`` (:class:`~undeepvo.inference.onnx_runtime.FastModels`, ONNX Runtime)
+or the compiled ones of ``undeepvo export --format aoti``
+(:class:`~undeepvo.inference.compiled.AotiModels`, AOTInductor), behind the interface of
 :class:`~undeepvo.inference.engine.Engine`, so :class:`~undeepvo.inference.odometry.Odometry`,
 :func:`~undeepvo.inference.odometry.run_sequence` and ``undeepvo infer`` take an export folder
 wherever they take a checkpoint.
@@ -21,10 +23,11 @@ from undeepvo.inference.engine import Engine, InferenceEngine
 from undeepvo.inference.onnx_runtime import FastModels, read_manifest
 
 class FastEngine(Engine):
-    """Depth and relative pose with the int8 ONNX Runtime networks of an export folder.
+    """Depth and relative pose with the fast networks of an export folder.
 
     Args:
-        models: the loaded fast path. train_camera: intrinsics at training time, at the network size.
+        models: the loaded fast path (:class:`FastModels` or :class:`~undeepvo.inference.compiled.AotiModels`).
+        train_camera: intrinsics at training time, at the network size.
 
     Shapes as :class:`~undeepvo.inference.engine.Engine`: ``depth`` ``(N, 3, h, w) -> (N, 1, h, w)``
     metres, ``pose_vectors`` two ``(N, 3, h, w)`` -> ``(N, 6)``; float32 CPU tensors.
@@ -35,18 +38,23 @@ class FastEngine(Engine):
         self.size = models.size
         self.train_camera = train_camera
         self.device = torch.device("cpu")
-        self.precision = "int8"
-        self.workers = models.workers
+        self.precision = getattr(models, "precision", "int8")
+        self.workers = getattr(models, "workers", 1)
         self.source = source or {}
         self.checkpoint_step = self.source.get("step")
 
     @classmethod
     def from_dir(cls, export_dir, workers: int | None = None) -> "FastEngine":
+        """The compiled networks of an ``aoti`` export, else the int8 fast path of an ``--fast`` one."""
         manifest = read_manifest(export_dir)
         cam = manifest.get("train_camera")
         if not cam:
             raise CheckpointError(f"{export_dir}: the export manifest has no 'train_camera' (intrinsics at training time)")
         camera = Camera.from_dict(cam)
+        if manifest.get("backend") == "aoti":
+            from undeepvo.inference.compiled import AotiModels
+
+            return cls(AotiModels.from_dir(export_dir), camera, manifest.get("source"))
         return cls(FastModels.from_dir(export_dir, workers), camera, manifest.get("source"))
 
     @staticmethod
@@ -66,10 +74,13 @@ class FastEngine(Engine):
         return torch.from_numpy(p)
 
     def map_ordered(self, fn, items):
-        return self.models.map_ordered(fn, items)
+        if hasattr(self.models, "map_ordered"):
+            return self.models.map_ordered(fn, items)
+        return map(fn, items)
 
     def close(self) -> None:
-        self.models.close()
+        if hasattr(self.models, "close"):
+            self.models.close()
 
 
 # -- accuracy --------------------------------------------------------------------------------------

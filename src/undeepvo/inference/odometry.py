@@ -12,8 +12,9 @@ Two ways in, with the same arithmetic (:func:`infer_frames`):
   pipeline of frames with :meth:`Odometry.stream`;
 * :func:`run_sequence` -- a whole sequence in batches, written to disk (what ``undeepvo infer`` runs).
 
-Both take a checkpoint (the PyTorch networks) or an ``undeepvo export --fast`` folder (the int8
-fast path under ONNX Runtime, :class:`~undeepvo.inference.fast.FastEngine`).
+Both take a checkpoint (the PyTorch networks) or an export folder (:class:`~undeepvo.inference.fast.FastEngine`):
+``undeepvo export --fast`` (the int8 fast path under ONNX Runtime) or ``undeepvo export --format
+aoti`` (both networks compiled ahead of time by TorchInductor, bf16 on CPUs that compute it natively).
 """
 
 from __future__ import annotations
@@ -80,7 +81,8 @@ def _load_engine(engine_or_checkpoint, device=None, precision: str = "fp32") -> 
         if device is not None and not str(device).startswith("cpu"):
             raise ConfigError(f"--device {device}: the fast path of an export folder runs on the CPU")
         if precision != "fp32":
-            raise ConfigError(f"--precision {precision} applies to a checkpoint; an export folder's fast path is int8")
+            raise ConfigError(f"--precision {precision} applies to a checkpoint; an export folder's arithmetic is fixed "
+                              "when it is written (see its export.json)")
         return FastEngine.from_dir(engine_or_checkpoint)
     if device is None:
         device = "cuda" if torch.cuda.is_available() else "cpu"
@@ -132,7 +134,7 @@ class Odometry:
 
     Args:
         engine_or_checkpoint: an :class:`~undeepvo.inference.engine.Engine`, a checkpoint path, or
-            an ``undeepvo export --fast`` folder (the int8 fast path).
+            an export folder (``undeepvo export --fast``: the int8 fast path; ``--format aoti``: the compiled one).
         camera: intrinsics of the frames that will be fed, at their own size.
         device, precision: used when loading a checkpoint (device None: cuda when available).
         refine: refine each pose photometrically on the predicted depth
@@ -144,7 +146,7 @@ class Odometry:
         for image in frames:                  # (H, W, 3) uint8
             T_w_k, depth = vo.step(image)     # (4, 4) float64, (h_net, w_net) float32 metres
 
-        vo = Odometry("export_dir", camera)   # `undeepvo export --fast`: the int8 CPU path
+        vo = Odometry("export_dir", camera)   # `undeepvo export --fast` or `--format aoti`: the fast CPU paths
         for T_w_k, depth in vo.stream(camera_frames):   # two frames in flight, one per core
             ...
     """

@@ -173,16 +173,25 @@ def geometric_registration_loss(depth_k, depth_k1, T_k_k1, K, relative: bool = T
 # ---------------------------------------------------------------------------------------------
 
 
-def edge_aware_smoothness(depth: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
+def edge_aware_smoothness(depth: torch.Tensor, image: torch.Tensor, space: str = "depth") -> torch.Tensor:
     """Edge-aware first-order smoothness of depth (the paper's L_smo).
 
-    Depth is divided by its per-image mean first, so the term does not favour shrinking the
-    scene (which would otherwise lower every gradient).
+    The map is divided by its per-image mean first, so the term does not favour shrinking (or
+    growing) the scene, which would otherwise lower every gradient.
 
     Args:
-        depth: ``(B, 1, H, W)``.
+        depth: ``(B, 1, H, W)`` metres.
         image: ``(B, 3, H, W)``.
+        space: ``"depth"`` smooths mean-normalised depth; ``"disparity"`` smooths mean-normalised
+            inverse depth (Monodepth2's choice). In depth, a far surface beside a near one pays in
+            proportion to its depth difference, so the term pulls far depth towards near depth
+            where the photometric loss is weakest (a pixel of disparity spans tens of metres);
+            in disparity the far surfaces cost almost nothing.
     """
+    if space == "disparity":
+        depth = 1.0 / depth.clamp(min=1e-6)
+    elif space != "depth":
+        raise ValueError(f"smoothness space must be 'depth' or 'disparity', got {space!r}")
     d = depth / depth.mean(dim=(2, 3), keepdim=True).clamp(min=1e-6)
     dx = (d[..., :, 1:] - d[..., :, :-1]).abs()
     dy = (d[..., 1:, :] - d[..., :-1, :]).abs()

@@ -93,7 +93,8 @@ def undeepvo_loss(images: dict, depths: dict, poses: dict, K: torch.Tensor, base
         # depth map is smooth by construction.
         native = {name: pyramid[s].float() for name, pyramid in depths.items()}
         native_img = {name: _resize(im.float(), native[name]) for name, im in images.items()} if full_resolution else img
-        smooth = sum(edge_aware_smoothness(native[name], native_img[name]) for name in native) / 2**s
+        space = weights.get("smoothness_space", "depth")
+        smooth = sum(edge_aware_smoothness(native[name], native_img[name], space) for name in native) / 2**s
         sums["smoothness"] = sums["smoothness"] + smooth
     sums = {k: v / num_scales for k, v in sums.items()}
     sums["pose_consistency"] = pose_consistency_loss(
