@@ -108,7 +108,7 @@ def export_compiled(depth_net: nn.Module, pose_net: nn.Module, out_dir, precisio
                 warnings.simplefilter("ignore", UserWarning)
                 program = torch.export.export(module.eval(), args)
                 aoti.aoti_compile_and_package(program, package_path=str(out_dir / f"{name}.pt2"),
-                                                  inductor_configs={"freezing": True})
+                                              inductor_configs={"freezing": True})
         except Exception as exc:  # the compiler's errors are many and deep; name the step and the cause
             raise UndeepvoError(f"compiling the {name} network failed ({type(exc).__name__}: {str(exc).splitlines()[0][:300]}); "
                                 "AOTInductor needs a C++ compiler (gcc or clang) on PATH") from exc
