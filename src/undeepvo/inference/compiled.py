@@ -77,7 +77,7 @@ class AotiModels(ExportedModels):
     def __init__(self, pose_path, depth_path, size, manifest: dict | None = None):
         super().__init__(size, manifest)
         compiled = self.manifest.get("compiled", {})
-        self.precision = compiled.get("precision", "fp32")
+        self.precision = compiled.get("precision", self.precision)
         self.max_batch = int(compiled.get("max_batch", MAX_BATCH))
         aoti = inductor()
         self.pose_module = aoti.aoti_load_package(str(pose_path))

@@ -38,8 +38,8 @@ class FastEngine(Engine):
         self.size = models.size
         self.train_camera = train_camera
         self.device = torch.device("cpu")
-        self.precision = getattr(models, "precision", "int8")
-        self.workers = getattr(models, "workers", 1)
+        self.precision = models.precision
+        self.workers = models.workers
         self.source = source or {}
         self.checkpoint_step = self.source.get("step")
 
@@ -74,13 +74,10 @@ class FastEngine(Engine):
         return torch.from_numpy(p)
 
     def map_ordered(self, fn, items):
-        if hasattr(self.models, "map_ordered"):
-            return self.models.map_ordered(fn, items)
-        return map(fn, items)
+        return self.models.map_ordered(fn, items)
 
     def close(self) -> None:
-        if hasattr(self.models, "close"):
-            self.models.close()
+        self.models.close()
 
 
 # -- accuracy --------------------------------------------------------------------------------------

@@ -98,9 +98,20 @@ class ExportedModels:
 
     Shapes: :meth:`pose` ``((B, 3, H, W), (B, 3, H, W)) -> (B, 6)``; :meth:`depth`
     ``(B, 3, H, W) -> (B, 1, H, W)`` metres; float32 in and out, ``(W, H) == size``.
+    ``precision``: the networks' arithmetic; ``workers``: how many frames :meth:`map_ordered`
+    computes at once (here one at a time).
     """
 
     backend = ""
+    precision = "fp32"
+    workers = 1
+
+    def map_ordered(self, fn, items):
+        """Yield ``fn(item)`` for each of ``items`` in order."""
+        return map(fn, items)
+
+    def close(self) -> None:
+        """Release what the runtime holds (nothing here)."""
 
     def __init__(self, size, manifest: dict | None = None):
         self.size = (int(size[0]), int(size[1]))
@@ -200,6 +211,7 @@ class FastModels(ExportedModels):
     """
 
     backend = "onnx-int8"
+    precision = "int8"
 
     def __init__(self, pose_path, depth_path, size, mirror_signs=None, workers: int = 2, manifest: dict | None = None):
         super().__init__(size, manifest)
