@@ -137,7 +137,10 @@ PRESETS: dict[str, dict] = {
     # fp32 on one without, where emulated bf16 is many times slower.
     "cpu": {
         "data": {"size": [256, 80]},
-        "model": {"width": 0.25, "pose_width": 0.5, "norm": "batch", "padding": "replicate"},
+        # max_depth 400 puts the middle of the log-depth range (sigmoid 0.5) at 14 m instead of 7 m,
+        # near the scenes' median depth. Measured (2,000 steps, world seed 0, same seed and threads):
+        # held-out Abs Rel 0.1447 / 0.1450 against 0.1478 / 0.1474 with 100 m; run-to-run noise 0.001.
+        "model": {"width": 0.25, "pose_width": 0.5, "norm": "batch", "padding": "replicate", "max_depth": 400.0},
         "train": {"batch_size": 4, "precision": "auto", "checkpoint_every": 100, "val_every": 500, "image_every": 250},
     },
 }
