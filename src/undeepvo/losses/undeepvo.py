@@ -55,6 +55,7 @@ def undeepvo_loss(images: dict, depths: dict, poses: dict, K: torch.Tensor, base
     """
     num_scales = int(weights["num_scales"])
     full_resolution = bool(weights["full_resolution"])
+    smoothness_space = weights["smoothness_space"]
     H, W = images["left_k"].shape[-2:]
     sums = {name: images["left_k"].new_zeros(()) for name in TERMS}
     sides = ("left", "right") if weights.get("temporal_both_sides", True) else ("left",)
@@ -93,8 +94,7 @@ def undeepvo_loss(images: dict, depths: dict, poses: dict, K: torch.Tensor, base
         # depth map is smooth by construction.
         native = {name: pyramid[s].float() for name, pyramid in depths.items()}
         native_img = {name: _resize(im.float(), native[name]) for name, im in images.items()} if full_resolution else img
-        space = weights.get("smoothness_space", "depth")
-        smooth = sum(edge_aware_smoothness(native[name], native_img[name], space) for name in native) / 2**s
+        smooth = sum(edge_aware_smoothness(native[name], native_img[name], smoothness_space) for name in native) / 2**s
         sums["smoothness"] = sums["smoothness"] + smooth
     sums = {k: v / num_scales for k, v in sums.items()}
     sums["pose_consistency"] = pose_consistency_loss(
@@ -109,7 +109,7 @@ class UnDeepVOLoss(nn.Module):
 
     def __init__(self, weights: dict):
         super().__init__()
-        missing = [k for k in TERMS + ("ssim_weight", "num_scales", "pose_lambda_p", "pose_lambda_o", "full_resolution") if k not in weights]
+        missing = [k for k in TERMS + ("ssim_weight", "num_scales", "pose_lambda_p", "pose_lambda_o", "full_resolution", "smoothness_space") if k not in weights]
         if missing:
             raise ValueError(f"loss weights missing: {missing}")
         self.weights = dict(weights)
