@@ -141,7 +141,11 @@ PRESETS: dict[str, dict] = {
         # near the scenes' median depth. Measured (2,000 steps, world seed 0, same seed and threads):
         # held-out Abs Rel 0.1447 / 0.1450 against 0.1478 / 0.1474 with 100 m; run-to-run noise 0.001.
         "model": {"width": 0.25, "pose_width": 0.5, "norm": "batch", "padding": "replicate", "max_depth": 400.0},
-        "train": {"batch_size": 4, "precision": "auto", "checkpoint_every": 100, "val_every": 500, "image_every": 250},
+        # channels_last: oneDNN's convolutions run NHWC natively, and contiguous (NCHW) tensors are
+        # reordered on every call. Measured on 2 cores of a Zen 4 EPYC (bf16, compiled loss, one
+        # process, steps interleaved): 0.597 -> 0.468 s a step; eager bf16 0.663 -> 0.581, fp32 0.746 -> 0.656.
+        "train": {"batch_size": 4, "precision": "auto", "channels_last": True, "checkpoint_every": 100, "val_every": 500,
+                  "image_every": 250},
     },
 }
 

@@ -62,7 +62,7 @@ def photometric_error(synthesized: torch.Tensor, target: torch.Tensor, ssim_weig
     return ssim_weight * dssim + (1 - ssim_weight) * l1
 
 
-def masked_photometric_loss(synthesized, target, valid, ssim_weight: float = 0.85) -> torch.Tensor:
+def masked_photometric_loss(synthesized, target, valid, ssim_weight: float = 0.85, groups: int = 1) -> torch.Tensor:
     """Mean photometric error over the ``valid`` pixels of a synthesised view.
 
     Invalid pixels (sampled from outside the other view) are replaced by the target before the
@@ -74,19 +74,30 @@ def masked_photometric_loss(synthesized, target, valid, ssim_weight: float = 0.8
     Args:
         synthesized, target: ``(B, C, H, W)`` in [0, 1].
         valid: ``(B, 1, H, W)`` bool.
+        groups: the batch is ``groups`` stacked batches of ``B / groups`` (see :func:`masked_mean`).
 
     Returns:
         scalar.
     """
     filled = torch.where(valid, synthesized, target)
-    return masked_mean(photometric_error(filled, target, ssim_weight), valid)
+    return masked_mean(photometric_error(filled, target, ssim_weight), valid, groups)
 
 
-def masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+def masked_mean(values: torch.Tensor, mask: torch.Tensor, groups: int = 1) -> torch.Tensor:
     """Mean of ``values`` ``(B, C, H, W)`` over pixels where ``mask`` ``(B, 1, H, W)`` is true.
 
-    Returns 0 (with a gradient path) when the mask is empty, so a batch with no valid pixel
-    cannot turn the loss into NaN.
+    ``groups > 1``: the batch is ``groups`` batches of ``B / groups`` stacked along dim 0 (the
+    loss stacks the pairs that share a computation, so each op runs once on a bigger tensor);
+    the result is the sum of each group's own masked mean, exactly what separate calls would add up to.
+
+    Returns 0 (with a gradient path) for a group whose mask is empty, so a batch with no valid
+    pixel cannot turn the loss into NaN.
     """
     m = mask.to(values.dtype).expand_as(values)
-    return (values * m).sum() / m.sum().clamp(min=1.0)
+    if groups == 1:
+        return (values * m).sum() / m.sum().clamp(min=1.0)
+    if values.shape[0] % groups:
+        raise ValueError(f"masked_mean: a batch of {values.shape[0]} cannot be split into {groups} groups")
+    total = (values * m).reshape(groups, -1).sum(1)
+    count = m.reshape(groups, -1).sum(1).clamp(min=1.0)
+    return (total / count).sum()

@@ -5,6 +5,10 @@ Notation: ``I`` images ``(B, 3, H, W)`` in [0, 1]; ``D`` depth ``(B, 1, H, W)`` 
 ``(B, 4, 4)`` the pose of frame k+1 in frame k (see :mod:`undeepvo`). Every function returns a
 scalar loss and, where useful for logging, the synthesised images.
 
+Batching: ``groups > 1`` says the batch holds ``groups`` independent batches stacked along dim 0
+(the full loss stacks the pairs that share one computation, so each op runs once, on a bigger
+tensor). The result is then the sum of what each group alone would give.
+
 Masks: a synthesised pixel counts only when its source position falls inside the other image
 (and, for the temporal terms, in front of the other camera). Pixels that leave the view are the
 ones no depth or pose could explain.
@@ -37,7 +41,7 @@ def stereo_disparities(depth_left, depth_right, K, baseline):
     return depth_to_disparity(depth_left, fx, baseline), depth_to_disparity(depth_right, fx, baseline)
 
 
-def spatial_photometric_loss(left, right, disp_left, disp_right, ssim_weight: float = 0.85):
+def spatial_photometric_loss(left, right, disp_left, disp_right, ssim_weight: float = 0.85, groups: int = 1):
     """Left-right photometric consistency in both directions.
 
     The left view is synthesised from the right one with the left disparity, and vice versa.
@@ -51,13 +55,13 @@ def spatial_photometric_loss(left, right, disp_left, disp_right, ssim_weight: fl
     """
     left_from_right, valid_l = warp_stereo(right, disp_left, target_is_left=True)
     right_from_left, valid_r = warp_stereo(left, disp_right, target_is_left=False)
-    loss = masked_photometric_loss(left_from_right, left, valid_l, ssim_weight) + masked_photometric_loss(
-        right_from_left, right, valid_r, ssim_weight
+    loss = masked_photometric_loss(left_from_right, left, valid_l, ssim_weight, groups) + masked_photometric_loss(
+        right_from_left, right, valid_r, ssim_weight, groups
     )
     return loss, left_from_right, right_from_left
 
 
-def disparity_consistency_loss(disp_left: torch.Tensor, disp_right: torch.Tensor) -> torch.Tensor:
+def disparity_consistency_loss(disp_left: torch.Tensor, disp_right: torch.Tensor, groups: int = 1) -> torch.Tensor:
     """The paper's disparity consistency: each disparity map against the other one synthesised.
 
     ``D_dis`` of one view is the other view's disparity map warped with this view's disparity.
@@ -71,7 +75,8 @@ def disparity_consistency_loss(disp_left: torch.Tensor, disp_right: torch.Tensor
     right_in_left, valid_l = warp_stereo(disp_right, disp_left, target_is_left=True)
     left_in_right, valid_r = warp_stereo(disp_left, disp_right, target_is_left=False)
     return (
-        masked_mean((right_in_left - disp_left).abs(), valid_l) + masked_mean((left_in_right - disp_right).abs(), valid_r)
+        masked_mean((right_in_left - disp_left).abs(), valid_l, groups)
+        + masked_mean((left_in_right - disp_right).abs(), valid_r, groups)
     ) / width
 
 
@@ -106,7 +111,7 @@ def _reproject(depth_target, T_source_target, K):
     return points_source, pix, in_front
 
 
-def _temporal_one_way(image_target, depth_target, image_source, depth_source, T_source_target, K, ssim_weight, relative):
+def _temporal_one_way(image_target, depth_target, image_source, depth_source, T_source_target, K, ssim_weight, relative, groups):
     """Photometric and 3D registration error of one direction (target <- source).
 
     One bilinear sampling fetches both the source image and the source's own 3D points.
@@ -116,18 +121,19 @@ def _temporal_one_way(image_target, depth_target, image_source, depth_source, T_
     sampled, inside = sample_image(torch.cat([image_source.float(), source_points], 1), pix)
     valid = inside & in_front
     synthesized, sampled_points = sampled[:, :3], sampled[:, 3:]
-    photo = masked_photometric_loss(synthesized, image_target.float(), valid, ssim_weight)
+    photo = masked_photometric_loss(synthesized, image_target.float(), valid, ssim_weight, groups)
     # The paper's L_geo: the target's points transformed into the source frame against the
     # source's own points at the corresponding pixel (L1 over x, y, z).
     residual = (points_target_in_source - sampled_points).abs().sum(1, keepdim=True)
     if relative:
         # Divided by the mean z of the two points: see temporal_losses for why.
         residual = residual / (0.5 * (points_target_in_source[:, 2:3] + sampled_points[:, 2:3])).clamp(min=1e-3)
-    geo = masked_mean(residual, valid)
+    geo = masked_mean(residual, valid, groups)
     return photo, geo, synthesized
 
 
-def temporal_losses(image_k, image_k1, depth_k, depth_k1, T_k_k1, K, ssim_weight: float = 0.85, relative_registration: bool = True):
+def temporal_losses(image_k, image_k1, depth_k, depth_k1, T_k_k1, K, ssim_weight: float = 0.85, relative_registration: bool = True,
+                    groups: int = 1):
     """Temporal photometric and 3D geometric registration losses, both directions.
 
     ``I'_k`` is synthesised from ``I_{k+1}`` with ``D_k`` and the transform taking frame-k points
@@ -146,15 +152,21 @@ def temporal_losses(image_k, image_k1, depth_k, depth_k1, T_k_k1, K, ssim_weight
         depth_k, depth_k1: ``(B, 1, H, W)``.
         T_k_k1: ``(B, 4, 4)``.
         K: ``(B, 3, 3)``.
+        groups: see the module docstring.
 
     Returns:
-        ``(photometric, geometric, synthesized_k, synthesized_k1)``.
+        ``(photometric, geometric, synthesized_k, synthesized_k1)``: each loss the sum over both
+        directions (and groups) of its masked mean.
     """
-    T_k1_k = invert_se3(T_k_k1.float())
-    rel = relative_registration
-    photo_a, geo_a, synth_k = _temporal_one_way(image_k, depth_k, image_k1, depth_k1, T_k1_k, K, ssim_weight, rel)
-    photo_b, geo_b, synth_k1 = _temporal_one_way(image_k1, depth_k1, image_k, depth_k, T_k_k1.float(), K, ssim_weight, rel)
-    return photo_a + photo_b, geo_a + geo_b, synth_k, synth_k1
+    T_k_k1 = T_k_k1.float()
+    # Both directions in one pass: targets (k, k+1) from sources (k+1, k), stacked as two more groups.
+    N = image_k.shape[0]
+    photo, geo, synthesized = _temporal_one_way(
+        torch.cat([image_k, image_k1]), torch.cat([depth_k, depth_k1]), torch.cat([image_k1, image_k]),
+        torch.cat([depth_k1, depth_k]), torch.cat([invert_se3(T_k_k1), T_k_k1]), torch.cat([K, K]), ssim_weight,
+        relative_registration, 2 * groups,
+    )
+    return photo, geo, synthesized[:N], synthesized[N:]
 
 
 def geometric_registration_loss(depth_k, depth_k1, T_k_k1, K, relative: bool = True) -> torch.Tensor:
@@ -173,7 +185,7 @@ def geometric_registration_loss(depth_k, depth_k1, T_k_k1, K, relative: bool = T
 # ---------------------------------------------------------------------------------------------
 
 
-def edge_aware_smoothness(depth: torch.Tensor, image: torch.Tensor, space: str = "depth") -> torch.Tensor:
+def edge_aware_smoothness(depth: torch.Tensor, image: torch.Tensor, space: str = "depth", groups: int = 1) -> torch.Tensor:
     """Edge-aware first-order smoothness of depth (the paper's L_smo).
 
     The map is divided by its per-image mean first, so the term does not favour shrinking (or
@@ -187,6 +199,8 @@ def edge_aware_smoothness(depth: torch.Tensor, image: torch.Tensor, space: str =
             proportion to its depth difference, so the term pulls far depth towards near depth
             where the photometric loss is weakest (a pixel of disparity spans tens of metres);
             in disparity the far surfaces cost almost nothing.
+        groups: see the module docstring (every group has the same size, so the sum of their
+            means is ``groups`` times the mean over all).
     """
     if space == "disparity":
         depth = 1.0 / depth.clamp(min=1e-6)
@@ -197,4 +211,4 @@ def edge_aware_smoothness(depth: torch.Tensor, image: torch.Tensor, space: str =
     dy = (d[..., 1:, :] - d[..., :-1, :]).abs()
     ix = (image[..., :, 1:] - image[..., :, :-1]).abs().mean(1, keepdim=True)
     iy = (image[..., 1:, :] - image[..., :-1, :]).abs().mean(1, keepdim=True)
-    return (dx * torch.exp(-ix)).mean() + (dy * torch.exp(-iy)).mean()
+    return ((dx * torch.exp(-ix)).mean() + (dy * torch.exp(-iy)).mean()) * groups

@@ -39,6 +39,11 @@ def _upsample(depth: torch.Tensor, size) -> torch.Tensor:
     return F.interpolate(depth, size=size, mode="bilinear", align_corners=False)
 
 
+def _stack(tensors: dict, *names: str) -> torch.Tensor:
+    """``tensors[name]`` for each name, stacked along the batch (one group each)."""
+    return torch.cat([tensors[name] for name in names])
+
+
 def undeepvo_loss(images: dict, depths: dict, poses: dict, K: torch.Tensor, baseline: torch.Tensor, weights: dict):
     """Total loss and its terms.
 
@@ -74,27 +79,34 @@ def undeepvo_loss(images: dict, depths: dict, poses: dict, K: torch.Tensor, base
             K_s = scale_intrinsics(K.float(), w / W, h / H)
             img = {name: _resize(im.float(), like) for name, im in images.items()}
             d = {name: pyramid[s].float() for name, pyramid in depths.items()}
-        for t in ("k", "k1"):
-            disp_l, disp_r = stereo_disparities(d[f"left_{t}"], d[f"right_{t}"], K_s, baseline.float())
-            photo, l_from_r, _ = spatial_photometric_loss(img[f"left_{t}"], img[f"right_{t}"], disp_l, disp_r, weights["ssim_weight"])
-            sums["spatial_photometric"] = sums["spatial_photometric"] + photo
-            sums["disparity_consistency"] = sums["disparity_consistency"] + disparity_consistency_loss(disp_l, disp_r)
-            if s == 0 and t == "k":
-                visuals["left_from_right"] = l_from_r.detach()
-        for side in sides:
-            photo, geo, synth_k, _ = temporal_losses(
-                img[f"{side}_k"], img[f"{side}_k1"], d[f"{side}_k"], d[f"{side}_k1"], T[side], K_s, weights["ssim_weight"],
-                weights.get("relative_registration", True),
-            )
-            sums["temporal_photometric"] = sums["temporal_photometric"] + photo
-            sums["geometric_registration"] = sums["geometric_registration"] + geo
-            if s == 0 and side == "left":
-                visuals["left_k_from_k1"] = synth_k.detach()
+        # The pairs that share a computation are stacked along the batch (groups of B), so each op
+        # runs once per scale on a bigger tensor: a quarter of the ops for eager, and a graph a
+        # quarter the size for torch.compile. Each group keeps its own masked mean (losses/terms.py).
+        # Stereo: the pairs at k and at k+1.
+        disp_l, disp_r = stereo_disparities(_stack(d, "left_k", "left_k1"), _stack(d, "right_k", "right_k1"),
+                                            K_s.repeat(2, 1, 1), baseline.float().repeat(2))
+        photo, l_from_r, _ = spatial_photometric_loss(_stack(img, "left_k", "left_k1"), _stack(img, "right_k", "right_k1"),
+                                                      disp_l, disp_r, weights["ssim_weight"], groups=2)
+        sums["spatial_photometric"] = sums["spatial_photometric"] + photo
+        sums["disparity_consistency"] = sums["disparity_consistency"] + disparity_consistency_loss(disp_l, disp_r, groups=2)
+        # Temporal: the left and the right sequence (each both directions, see temporal_losses).
+        photo, geo, synth_k, _ = temporal_losses(
+            _stack(img, *(f"{side}_k" for side in sides)), _stack(img, *(f"{side}_k1" for side in sides)),
+            _stack(d, *(f"{side}_k" for side in sides)), _stack(d, *(f"{side}_k1" for side in sides)),
+            torch.cat([T[side] for side in sides]), K_s.repeat(len(sides), 1, 1), weights["ssim_weight"],
+            weights.get("relative_registration", True), groups=len(sides),
+        )
+        sums["temporal_photometric"] = sums["temporal_photometric"] + photo
+        sums["geometric_registration"] = sums["geometric_registration"] + geo
+        if s == 0:
+            B = images["left_k"].shape[0]
+            visuals["left_from_right"] = l_from_r[:B].detach()
+            visuals["left_k_from_k1"] = synth_k[:B].detach()
         # Smoothness always at each scale's own resolution (as Monodepth2 does): an upsampled
         # depth map is smooth by construction.
         native = {name: pyramid[s].float() for name, pyramid in depths.items()}
         native_img = {name: _resize(im.float(), native[name]) for name, im in images.items()} if full_resolution else img
-        smooth = sum(edge_aware_smoothness(native[name], native_img[name], smoothness_space) for name in native) / 2**s
+        smooth = edge_aware_smoothness(_stack(native, *native), _stack(native_img, *native), smoothness_space, groups=len(native)) / 2**s
         sums["smoothness"] = sums["smoothness"] + smooth
     sums = {k: v / num_scales for k, v in sums.items()}
     sums["pose_consistency"] = pose_consistency_loss(
