@@ -86,13 +86,13 @@ def test_quick_bench_cli_writes_the_documented_json(tmp_path, capsys):
     train = result["training"]["cpu"]  # --quick: the cpu preset, eager only (no minutes of compiling)
     assert positive_finite(train["eager_samples_per_s"]) and train["fast_samples_per_s"] is None
     assert train["size"] == [64, 32] and train["batch_size"] == 4
-    # The cpu preset's precision is "auto": bf16 where this CPU computes it natively, else fp32; the
-    # eager fp32 reference is always timed, and eager at that precision beside it when they differ.
+    # The cpu preset's precision is "auto": bf16 where this CPU computes it natively, else fp32, and
+    # it trains channels_last; the eager fp32 NCHW reference is always timed, and eager at the
+    # preset's precision and layout beside it (they differ in layout at least).
     assert train["precision"] == ("bf16" if native_bf16("cpu") else "fp32")
-    if train["precision"] == "fp32":
-        assert train["eager_precision_samples_per_s"] is None
-    else:
-        assert positive_finite(train["eager_precision_samples_per_s"])
+    assert train["channels_last"] is True
+    assert positive_finite(train["eager_precision_samples_per_s"])
+    assert "eager " + train["precision"] + " channels_last" in printed
     machine = result["machine"]
     assert machine["threads"] == 1 and machine["torch"] and machine["cpu"] is not None and machine["platform"]
     # The width is a choice: the other preset's model is reported beside it, at the same size.

@@ -99,3 +99,28 @@ def test_auto_precision_is_bf16_only_where_the_device_computes_it_natively(monke
         prec.resolve_precision("fp16", "cpu")
     with pytest.raises(ConfigError, match="train.precision must be one of"):
         prec.resolve_precision("fp8", "cpu")
+
+
+def test_channels_last_step_optimises_the_same_loss():
+    """The cpu preset trains channels_last (a memory layout for oneDNN): same loss, same gradients."""
+    config = resolve_config("cpu", overrides=["data.size=[64, 32]", "train.batch_size=2"])
+    assert config["train"]["channels_last"]
+    batch = random_training_batch(config)
+    nchw_model, nchw = _step(config, compile=False)
+    nhwc_model, nhwc = _step(config, compile=False, model=copy.deepcopy(nchw_model).to(memory_format=torch.channels_last))
+    nhwc_batch = {k: v.contiguous(memory_format=torch.channels_last) if v.ndim == 4 else v for k, v in batch.items()}
+    assert nhwc_batch["left_k"].is_contiguous(memory_format=torch.channels_last)
+    total_a, terms_a, _, _ = nchw.compute_loss(batch)
+    total_b, terms_b, _, _ = nhwc.compute_loss(nhwc_batch)
+    total_a.backward()
+    total_b.backward()
+    assert abs(float(total_b) - float(total_a)) <= 1e-4 * abs(float(total_a))
+    for name in TERMS:
+        assert abs(float(terms_b[name]) - float(terms_a[name])) <= 1e-4 * abs(float(terms_a[name])) + 1e-9, name
+    checked = 0
+    for (name, p_a), p_b in zip(nchw_model.named_parameters(), nhwc_model.parameters()):
+        if p_a.grad is None or p_a.grad.norm() == 0:
+            continue
+        assert _relative(p_b.grad, p_a.grad) <= 1e-3, name
+        checked += 1
+    assert checked > 20

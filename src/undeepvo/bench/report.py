@@ -83,13 +83,14 @@ def training_line(preset: str, tr: dict) -> str:
         f"training, {preset} preset (width {tr['width']}/{tr['pose_width']}, {tr['size'][0]}x{tr['size'][1]}, "
         f"batch {tr['batch_size']}, full loss, Adam): eager fp32 {fmt_number(tr['eager_samples_per_s'], 2)}"
     )
+    layout = " channels_last" if tr.get("channels_last") else ""
     if tr.get("eager_precision_samples_per_s") is not None:
-        head += f", eager {tr['precision']} {fmt_number(tr['eager_precision_samples_per_s'], 2)}"
+        head += f", eager {tr['precision']}{layout} {fmt_number(tr['eager_precision_samples_per_s'], 2)}"
     if tr["fast_samples_per_s"] is None:
         return head + " samples/s"
     fell_back = "" if tr["fast_compiled"] else " (compilation failed: eager fallback)"
     return (
-        f"{head}, fast ({tr['precision']}, compiled loss) {fmt_number(tr['fast_samples_per_s'], 2)} samples/s = "
+        f"{head}, fast ({tr['precision']}{layout}, compiled loss) {fmt_number(tr['fast_samples_per_s'], 2)} samples/s = "
         f"x{fmt_number(tr['speedup'], 2)} over fp32 eager (x{fmt_number(tr['compile_speedup'], 2)} from compiling)"
         f"{fell_back}; compile {fmt_number(tr['compile_seconds'], 0)} s"
     )

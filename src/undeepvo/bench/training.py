@@ -37,9 +37,10 @@ def random_training_batch(config: dict) -> dict:
     return batch
 
 
-def build_train_step(config: dict, compile: bool, precision: str | None = None):
+def build_train_step(config: dict, compile: bool, precision: str | None = None, channels_last: bool | None = None):
     """The trainer's step for ``config`` on the CPU, with fresh networks (seed 0) and Adam.
-    ``precision``: overrides ``train.precision`` (None: that setting, resolved on this machine)."""
+    ``precision``, ``channels_last``: override ``train.precision`` (None: that setting, resolved on
+    this machine) and ``train.channels_last`` (feed such a step :func:`as_layout` batches)."""
     from undeepvo.losses.undeepvo import UnDeepVOLoss
     from undeepvo.models.undeepvo import UnDeepVO
     from undeepvo.training.step import TrainStep
@@ -47,7 +48,7 @@ def build_train_step(config: dict, compile: bool, precision: str | None = None):
     torch.manual_seed(0)
     model = UnDeepVO(config).train()
     tcfg = config["train"]
-    if tcfg["channels_last"]:
+    if tcfg["channels_last"] if channels_last is None else channels_last:
         model = model.to(memory_format=torch.channels_last)
     optimizer = torch.optim.Adam(model.parameters(), lr=tcfg["lr"], betas=tuple(tcfg["betas"]))
     scaler = torch.amp.GradScaler("cpu", enabled=False)
@@ -55,6 +56,13 @@ def build_train_step(config: dict, compile: bool, precision: str | None = None):
     precision = precision or resolve_precision(tcfg["precision"], "cpu")
     return TrainStep(model, model, UnDeepVOLoss(config["loss"]), optimizer, scaler, precision=precision,
                      dist=cpu, grad_clip=tcfg["grad_clip"], compile=compile)
+
+
+def as_layout(batch: dict, channels_last: bool) -> dict:
+    """``batch`` with its images in the memory layout the trainer gives them (``train.channels_last``)."""
+    if not channels_last:
+        return batch
+    return {k: v.contiguous(memory_format=torch.channels_last) if v.ndim == 4 else v for k, v in batch.items()}
 
 
 def _seconds(step, batch) -> float:
@@ -68,16 +76,18 @@ def bench_training(config: dict, *, fast: bool = True, warmup: int = 1, repeats:
 
     The paths, timed interleaved in one run:
 
-    * ``eager``: fp32, eager loss. The reference: what is optimised, at full precision.
+    * ``eager``: fp32, contiguous (NCHW) tensors, eager loss. The reference: what is optimised, at
+      full precision, with no speed setting.
     * ``eager_precision``: eager at ``train.precision`` as resolved on this machine (e.g. the cpu
-      preset's ``auto`` = bf16 on a CPU with AMX); measured only when that is not fp32, so the gain of
-      precision and of compilation can be told apart.
-    * ``fast`` (with ``fast``): what ``undeepvo train`` runs by default: that precision and the
-      compiled loss.
+      preset's ``auto`` = bf16 on a CPU with native bf16) and in its ``train.channels_last`` layout;
+      measured only when either differs from the reference, so the gain of precision and layout and
+      that of compilation can be told apart.
+    * ``fast`` (with ``fast``): what ``undeepvo train`` runs by default: that precision and layout,
+      and the compiled loss.
 
     Returns ``{"size", "width", "pose_width", "batch_size", "precision", "eager_samples_per_s",
     "eager_precision_samples_per_s", "fast_samples_per_s", "speedup", "compile_speedup",
-    "compile_seconds", "fast_compiled"}``. ``precision`` is the fast path's; ``speedup`` is fast over
+    "compile_seconds", "fast_compiled", "channels_last"}``. ``precision`` and ``channels_last`` are the fast path's; ``speedup`` is fast over
     fp32 eager, ``compile_speedup`` fast over eager at the same precision. Entries that were not
     measured are None; ``fast_compiled`` is False when compilation failed and the fast step fell
     back to eager. Rates are medians over ``repeats`` interleaved steps of each path.
@@ -85,24 +95,28 @@ def bench_training(config: dict, *, fast: bool = True, warmup: int = 1, repeats:
     batch = random_training_batch(config)
     batch_size = config["train"]["batch_size"]
     precision = resolve_precision(config["train"]["precision"], "cpu")
-    paths = {"eager": build_train_step(config, compile=False, precision="fp32")}
-    if precision != "fp32":
+    channels_last = bool(config["train"]["channels_last"])
+    paths = {"eager": build_train_step(config, compile=False, precision="fp32", channels_last=False)}
+    batches = {"eager": batch}
+    if precision != "fp32" or channels_last:
         paths["eager_precision"] = build_train_step(config, compile=False, precision=precision)
+        batches["eager_precision"] = as_layout(batch, channels_last)
     compile_seconds = None
     if fast:
         paths["fast"] = build_train_step(config, compile=True, precision=precision)
+        batches["fast"] = as_layout(batch, channels_last)
         log(f"training: compiling the fast path ({config['data']['size'][0]}x{config['data']['size'][1]}, "
             f"batch {batch_size}, {precision}; minutes on 2 cores)")
-        paths["fast"](batch)  # the compiling call
+        paths["fast"](batches["fast"])  # the compiling call
         compile_seconds = paths["fast"].compile_seconds
         log(f"training: compiled in {compile_seconds:.0f} s")
     for _ in range(warmup):
-        for step in paths.values():
-            step(batch)
+        for name, step in paths.items():
+            step(batches[name])
     times = {name: [] for name in paths}
     for _ in range(repeats):
         for name, step in paths.items():
-            times[name].append(_seconds(step, batch))
+            times[name].append(_seconds(step, batches[name]))
     rates = {name: batch_size / statistics.median(t) for name, t in times.items()}
     same_precision = rates.get("eager_precision", rates["eager"])
     m = config["model"]
@@ -116,8 +130,10 @@ def bench_training(config: dict, *, fast: bool = True, warmup: int = 1, repeats:
         "compile_speedup": rates["fast"] / same_precision if fast else None,
         "compile_seconds": compile_seconds,
         "fast_compiled": paths["fast"].compiled if fast else None,
+        "channels_last": channels_last,
     }
     log(f"training: eager fp32 {rates['eager']:.2f} samples/s"
-        + (f", eager {precision} {rates['eager_precision']:.2f}" if "eager_precision" in rates else "")
+        + (f", eager {precision}{' channels_last' if channels_last else ''} {rates['eager_precision']:.2f}"
+           if "eager_precision" in rates else "")
         + (f", fast {rates['fast']:.2f} samples/s (x{result['speedup']:.2f})" if fast else ""))
     return result
