@@ -105,7 +105,7 @@ DEFAULT_CONFIG: dict = {
         "precision": "fp32",
         "channels_last": False,
         # torch.compile the loss (training/step.py): "auto" (runs of at least 3000 steps or 30
-        # minutes: compiling takes about 2 minutes on 2 cores and wins 1.2-1.3x a step), true or false.
+        # minutes: compiling takes 2-4 minutes on 2 cores and wins 1.2-1.3x a step), true or false.
         "compile": "auto",
         "seed": 0,
         "grad_clip": 10.0,  # max global grad norm; None disables

@@ -7,9 +7,9 @@ to float32 rounding, see ``tests/test_step.py``). The networks stay eager: they 
 that oneDNN already runs well, compiling them doubled the compile time, and with the
 mirror-equivariant pose network inductor's backward failed a stride check (torch 2.13).
 
-Compilation happens at the first call and takes about 2 minutes on 2 cores (less with inductor's
+Compilation happens at the first call and takes 2-4 minutes on 2 cores (less with inductor's
 on-disk cache from an earlier run). The loss stacks the pairs that share a computation along the
-batch (losses/undeepvo.py), which halved the graph and so the compile time (251 -> 122 s on a Zen 4,
+batch (losses/undeepvo.py): a quarter of the ops, and half the compile time (251 -> 122 s on a Zen 4,
 same step time). When it fails (no C++ compiler, an unsupported backend), the step
 warns once and runs eagerly: a missing compiler never stops training.
 """
