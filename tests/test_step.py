@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from undeepvo.bench import random_training_batch
+from undeepvo.bench.training import as_layout
 from undeepvo.config import resolve_config
 from undeepvo.losses.undeepvo import TERMS, UnDeepVOLoss
 from undeepvo.models.undeepvo import UnDeepVO
@@ -32,6 +33,22 @@ def _relative(a: torch.Tensor, b: torch.Tensor) -> float:
     return float((a - b).norm() / b.norm().clamp(min=1e-12))
 
 
+def _assert_same_loss_and_gradients(ref, got, grad_rtol: float) -> None:
+    """``ref``, ``got``: ``(total, terms, model)`` after backward. Total and every term within 1e-4
+    relative; every non-zero parameter gradient within ``grad_rtol`` (and more than 20 of them)."""
+    (total_r, terms_r, model_r), (total_g, terms_g, model_g) = ref, got
+    assert abs(float(total_g) - float(total_r)) <= 1e-4 * abs(float(total_r))
+    for name in TERMS:
+        assert abs(float(terms_g[name]) - float(terms_r[name])) <= 1e-4 * abs(float(terms_r[name])) + 1e-9, name
+    checked = 0
+    for (name, p_r), p_g in zip(model_r.named_parameters(), model_g.parameters()):
+        if p_r.grad is None or p_r.grad.norm() == 0:
+            continue
+        assert _relative(p_g.grad, p_r.grad) <= grad_rtol, name
+        checked += 1
+    assert checked > 20
+
+
 @pytest.mark.slow
 def test_compiled_step_matches_eager_loss_terms_and_gradients():
     config = resolve_config("cpu", overrides=["data.size=[64, 32]", "train.batch_size=2"])
@@ -44,16 +61,7 @@ def test_compiled_step_matches_eager_loss_terms_and_gradients():
         warnings.simplefilter("error", RuntimeWarning)  # a fallback to eager would make the test vacuous
         total_f, terms_f, _, _ = fast._first_compiled_loss(batch)
     assert fast.compiled, "torch.compile fell back to eager"
-    assert abs(float(total_f) - float(total_e)) <= 1e-4 * abs(float(total_e))
-    for name in TERMS:
-        assert abs(float(terms_f[name]) - float(terms_e[name])) <= 1e-4 * abs(float(terms_e[name])) + 1e-9, name
-    checked = 0
-    for (name, p_e), p_f in zip(eager_model.named_parameters(), fast_model.parameters()):
-        if p_e.grad is None or p_e.grad.norm() == 0:
-            continue
-        assert _relative(p_f.grad, p_e.grad) <= 1e-4, name
-        checked += 1
-    assert checked > 20
+    _assert_same_loss_and_gradients((total_e, terms_e, eager_model), (total_f, terms_f, fast_model), grad_rtol=1e-4)
 
 
 def test_compile_failure_falls_back_to_eager_with_one_warning(monkeypatch):
@@ -108,19 +116,10 @@ def test_channels_last_step_optimises_the_same_loss():
     batch = random_training_batch(config)
     nchw_model, nchw = _step(config, compile=False)
     nhwc_model, nhwc = _step(config, compile=False, model=copy.deepcopy(nchw_model).to(memory_format=torch.channels_last))
-    nhwc_batch = {k: v.contiguous(memory_format=torch.channels_last) if v.ndim == 4 else v for k, v in batch.items()}
+    nhwc_batch = as_layout(batch, channels_last=True)
     assert nhwc_batch["left_k"].is_contiguous(memory_format=torch.channels_last)
     total_a, terms_a, _, _ = nchw.compute_loss(batch)
     total_b, terms_b, _, _ = nhwc.compute_loss(nhwc_batch)
     total_a.backward()
     total_b.backward()
-    assert abs(float(total_b) - float(total_a)) <= 1e-4 * abs(float(total_a))
-    for name in TERMS:
-        assert abs(float(terms_b[name]) - float(terms_a[name])) <= 1e-4 * abs(float(terms_a[name])) + 1e-9, name
-    checked = 0
-    for (name, p_a), p_b in zip(nchw_model.named_parameters(), nhwc_model.parameters()):
-        if p_a.grad is None or p_a.grad.norm() == 0:
-            continue
-        assert _relative(p_b.grad, p_a.grad) <= 1e-3, name
-        checked += 1
-    assert checked > 20
+    _assert_same_loss_and_gradients((total_a, terms_a, nchw_model), (total_b, terms_b, nhwc_model), grad_rtol=1e-3)
