@@ -17,7 +17,8 @@ import time
 import numpy as np
 import torch
 
-from undeepvo.bench.training import as_layout, build_train_step, random_training_batch
+from undeepvo.bench.training import build_train_step, random_training_batch
+from undeepvo.training.step import as_layout
 from undeepvo.config import resolve_config
 from undeepvo.data.dataset import StereoPairDataset
 from undeepvo.models.undeepvo import IMAGE_KEYS

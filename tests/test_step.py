@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from undeepvo.bench import random_training_batch
-from undeepvo.bench.training import as_layout
+from undeepvo.training.step import as_layout
 from undeepvo.config import resolve_config
 from undeepvo.losses.undeepvo import TERMS, UnDeepVOLoss
 from undeepvo.models.undeepvo import UnDeepVO

@@ -40,7 +40,7 @@ def random_training_batch(config: dict) -> dict:
 def build_train_step(config: dict, compile: bool, precision: str | None = None, channels_last: bool | None = None):
     """The trainer's step for ``config`` on the CPU, with fresh networks (seed 0) and Adam.
     ``precision``, ``channels_last``: override ``train.precision`` (None: that setting, resolved on
-    this machine) and ``train.channels_last`` (feed such a step :func:`as_layout` batches)."""
+    this machine) and ``train.channels_last`` (feed such a step :func:`~undeepvo.training.step.as_layout` batches)."""
     from undeepvo.losses.undeepvo import UnDeepVOLoss
     from undeepvo.models.undeepvo import UnDeepVO
     from undeepvo.training.step import TrainStep
@@ -56,13 +56,6 @@ def build_train_step(config: dict, compile: bool, precision: str | None = None, 
     precision = precision or resolve_precision(tcfg["precision"], "cpu")
     return TrainStep(model, model, UnDeepVOLoss(config["loss"]), optimizer, scaler, precision=precision,
                      dist=cpu, grad_clip=tcfg["grad_clip"], compile=compile)
-
-
-def as_layout(batch: dict, channels_last: bool) -> dict:
-    """``batch`` with its images in the memory layout the trainer gives them (``train.channels_last``)."""
-    if not channels_last:
-        return batch
-    return {k: v.contiguous(memory_format=torch.channels_last) if v.ndim == 4 else v for k, v in batch.items()}
 
 
 def _seconds(step, batch) -> float:
@@ -92,6 +85,8 @@ def bench_training(config: dict, *, fast: bool = True, warmup: int = 1, repeats:
     measured are None; ``fast_compiled`` is False when compilation failed and the fast step fell
     back to eager. Rates are medians over ``repeats`` interleaved steps of each path.
     """
+    from undeepvo.training.step import as_layout
+
     batch = random_training_batch(config)
     batch_size = config["train"]["batch_size"]
     precision = resolve_precision(config["train"]["precision"], "cpu")

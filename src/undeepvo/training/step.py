@@ -25,6 +25,14 @@ from undeepvo.models.undeepvo import IMAGE_KEYS
 from undeepvo.training.distributed import DistInfo, all_finite
 from undeepvo.utils.precision import autocast_context
 
+def as_layout(batch: dict, channels_last: bool) -> dict:
+    """``batch`` with its images (:data:`IMAGE_KEYS`, ``(B, 3, H, W)``) in the memory layout of
+    ``train.channels_last``; other entries unchanged."""
+    if not channels_last:
+        return batch
+    return {k: v.contiguous(memory_format=torch.channels_last) if k in IMAGE_KEYS else v for k, v in batch.items()}
+
+
 COMPILE_CHOICES = ("auto", True, False)
 # "auto" compiles runs of at least this many steps (or budgets of at least this many minutes):
 # below that, the minutes of compilation are not won back. Measured on 2 idle cores, cpu preset

@@ -22,13 +22,13 @@ from torch.utils.data import DataLoader
 from undeepvo.config import complete_config, resolve_config, validate_config
 from undeepvo.errors import ConfigError, DataError, TrainingDiverged
 from undeepvo.losses.undeepvo import TERMS, UnDeepVOLoss
-from undeepvo.models.undeepvo import IMAGE_KEYS, UnDeepVO
+from undeepvo.models.undeepvo import UnDeepVO
 from undeepvo.models.checkpoint import load_checkpoint, load_model_state, model_payload, save_checkpoint
 from undeepvo.training.distributed import DistInfo, barrier, cleanup, init_distributed
 from undeepvo.training.interrupt import StopSignals, interrupted
 from undeepvo.training.run_folder import check_run_folder, clear_run_folder, with_absolute_paths
 from undeepvo.training.sampler import ResumableDistributedSampler
-from undeepvo.training.step import TrainStep, should_compile
+from undeepvo.training.step import TrainStep, as_layout, should_compile
 from undeepvo.utils.precision import resolve_precision
 from undeepvo.utils.progress import Progress
 
@@ -290,13 +290,8 @@ class Trainer:
     # -- one step --------------------------------------------------------------------------
 
     def _to_device(self, batch: dict) -> dict:
-        out = {}
-        for key, value in batch.items():
-            value = value.to(self.dist.device, non_blocking=True)
-            if key in IMAGE_KEYS and self.tcfg["channels_last"]:
-                value = value.contiguous(memory_format=torch.channels_last)
-            out[key] = value
-        return out
+        moved = {key: value.to(self.dist.device, non_blocking=True) for key, value in batch.items()}
+        return as_layout(moved, self.tcfg["channels_last"])
 
     def _build_step(self, compile: bool) -> None:
         self.step_fn = TrainStep(
