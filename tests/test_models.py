@@ -84,3 +84,15 @@ def test_padding_comes_from_the_config_and_old_configs_default_to_zeros():
     assert not pose_net.mirror_equivariant  # the legacy value, not today's default
     with pytest.raises(ValueError, match="padding"):
         DepthNet((64, 32), padding="reflect")
+
+
+def test_replicate_pad_is_torch_replicate_padding_in_both_layouts():
+    import torch.nn.functional as F
+
+    from undeepvo.models.layers import replicate_pad
+
+    x = torch.arange(2 * 3 * 4 * 5, dtype=torch.float64).reshape(2, 3, 4, 5)
+    for layout in (torch.contiguous_format, torch.channels_last):
+        got = replicate_pad(x.contiguous(memory_format=layout), 2)
+        assert torch.equal(got, F.pad(x, [2, 2, 2, 2], mode="replicate"))
+    assert replicate_pad(x, 1)[0, 0, 0, 0] == x[0, 0, 0, 0] and replicate_pad(x, 1)[0, 0, -1, -1] == x[0, 0, -1, -1]

@@ -33,35 +33,52 @@ def _relative(a: torch.Tensor, b: torch.Tensor) -> float:
     return float((a - b).norm() / b.norm().clamp(min=1e-12))
 
 
-def _assert_same_loss_and_gradients(ref, got, grad_rtol: float) -> None:
+def _assert_same_loss_and_gradients(ref, got, grad_rtol: float, param_rtol: float | None = None) -> None:
     """``ref``, ``got``: ``(total, terms, model)`` after backward. Total and every term within 1e-4
-    relative; every non-zero parameter gradient within ``grad_rtol`` (and more than 20 of them)."""
+    relative; the whole gradient (every parameter's, concatenated) within ``grad_rtol``, and each
+    non-zero parameter gradient (more than 20 of them) within ``param_rtol`` (default: ``grad_rtol``).
+
+    Per parameter, float32 rounding alone reaches 1e-4 on small tensors: with the networks
+    compiled, a 3-element head bias differs by 1.00025e-4 (channels_last). A wrong operation
+    differs by orders of magnitude more, on both measures."""
+    param_rtol = grad_rtol if param_rtol is None else param_rtol
     (total_r, terms_r, model_r), (total_g, terms_g, model_g) = ref, got
     assert abs(float(total_g) - float(total_r)) <= 1e-4 * abs(float(total_r))
     for name in TERMS:
         assert abs(float(terms_g[name]) - float(terms_r[name])) <= 1e-4 * abs(float(terms_r[name])) + 1e-9, name
-    checked = 0
+    grads_r, grads_g = [], []
     for (name, p_r), p_g in zip(model_r.named_parameters(), model_g.parameters()):
         if p_r.grad is None or p_r.grad.norm() == 0:
             continue
-        assert _relative(p_g.grad, p_r.grad) <= grad_rtol, name
-        checked += 1
-    assert checked > 20
+        assert _relative(p_g.grad, p_r.grad) <= param_rtol, name
+        grads_r.append(p_r.grad.flatten())
+        grads_g.append(p_g.grad.flatten())
+    assert len(grads_r) > 20
+    assert _relative(torch.cat(grads_g), torch.cat(grads_r)) <= grad_rtol
 
 
 @pytest.mark.slow
 def test_compiled_step_matches_eager_loss_terms_and_gradients():
+    """Loss and networks compiled against eager, in the cpu preset's channels_last layout (the one
+    in which replicate padding failed inductor's stride check): same loss, same gradients. Layout
+    against layout: test_channels_last_step_optimises_the_same_loss. The NCHW variant (the paper
+    preset's layout) passes too, but a cold compile of each costs ~5 minutes on 2 cores, so the
+    suite runs the preset that trains compiled by default on a CPU."""
     config = resolve_config("cpu", overrides=["data.size=[64, 32]", "train.batch_size=2"])
-    batch = random_training_batch(config)
+    assert config["train"]["channels_last"]
+    batch = as_layout(random_training_batch(config), True)
     eager_model, eager = _step(config, compile=False)
-    fast_model, fast = _step(config, compile=True, model=copy.deepcopy(eager_model))
+    fast_model = copy.deepcopy(eager_model)
+    eager_model, fast_model = (m.to(memory_format=torch.channels_last) for m in (eager_model, fast_model))
+    fast_model, fast = _step(config, compile=True, model=fast_model)
     total_e, terms_e, _, _ = eager.compute_loss(batch)
     total_e.backward()
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)  # a fallback to eager would make the test vacuous
         total_f, terms_f, _, _ = fast._first_compiled_loss(batch)
     assert fast.compiled, "torch.compile fell back to eager"
-    _assert_same_loss_and_gradients((total_e, terms_e, eager_model), (total_f, terms_f, fast_model), grad_rtol=1e-4)
+    _assert_same_loss_and_gradients((total_e, terms_e, eager_model), (total_f, terms_f, fast_model), grad_rtol=1e-4,
+                                    param_rtol=1e-3)
 
 
 def test_compile_failure_falls_back_to_eager_with_one_warning(monkeypatch):

@@ -104,8 +104,9 @@ DEFAULT_CONFIG: dict = {
         # has native bf16, else fp32; utils/precision.py). The run's summary.json records the choice.
         "precision": "fp32",
         "channels_last": False,
-        # torch.compile the loss (training/step.py): "auto" (runs of at least 3000 steps or 30
-        # minutes: compiling takes 2-4 minutes on 2 cores and wins 1.2-1.3x a step), true or false.
+        # torch.compile the loss and the networks (training/step.py): "auto" (runs of at least 3000
+        # steps or 30 minutes: compiling takes 2-5 minutes on 2 cores with a cold cache, and a
+        # cpu-preset step is 1.2-1.4x faster than eager), true or false.
         "compile": "auto",
         "seed": 0,
         "grad_clip": 10.0,  # max global grad norm; None disables

@@ -90,7 +90,7 @@ def training_line(preset: str, tr: dict) -> str:
         return head + " samples/s"
     fell_back = "" if tr["fast_compiled"] else " (compilation failed: eager fallback)"
     return (
-        f"{head}, fast ({tr['precision']}{layout}, compiled loss) {fmt_number(tr['fast_samples_per_s'], 2)} samples/s = "
+        f"{head}, fast ({tr['precision']}{layout}, compiled loss and networks) {fmt_number(tr['fast_samples_per_s'], 2)} samples/s = "
         f"x{fmt_number(tr['speedup'], 2)} over fp32 eager (x{fmt_number(tr['compile_speedup'], 2)} from compiling)"
         f"{fell_back}; compile {fmt_number(tr['compile_seconds'], 0)} s"
     )

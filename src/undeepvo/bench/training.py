@@ -1,5 +1,5 @@
 """Training speed: samples/s of the trainer's own step (:class:`~undeepvo.training.step.TrainStep`),
-fp32 eager against the default fast path (the preset's precision, compiled loss), measured in the
+fp32 eager against the default fast path (the preset's precision, compiled loss and networks), measured in the
 same run and interleaved.
 
 A sample is one stereo pair of frames (4 images, 2 pose pairs). The paths' steps alternate
@@ -76,7 +76,7 @@ def bench_training(config: dict, *, fast: bool = True, warmup: int = 1, repeats:
       measured only when either differs from the reference, so the gain of precision and layout and
       that of compilation can be told apart.
     * ``fast`` (with ``fast``): what ``undeepvo train`` runs by default: that precision and layout,
-      and the compiled loss.
+      and the compiled loss and networks.
 
     Returns ``{"size", "width", "pose_width", "batch_size", "precision", "eager_samples_per_s",
     "eager_precision_samples_per_s", "fast_samples_per_s", "speedup", "compile_speedup",

@@ -25,7 +25,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from undeepvo.config import DEFAULT_CONFIG, DEFAULT_SIZE
-from undeepvo.models.layers import check_input, conv, normalize_images, scaled_channels
+from undeepvo.models.layers import Conv2d, check_input, conv, normalize_images, scaled_channels
 
 _MODEL = DEFAULT_CONFIG["model"]
 
@@ -77,7 +77,7 @@ class DepthNet(nn.Module):
             extra = 1 if 0 <= scale < NUM_SCALES - 1 else 0  # upsampled coarser depth
             self.iconvs.append(conv(out_ch + skips[level] + extra, out_ch, 3, 1, act, norm, padding))
             if scale < NUM_SCALES:
-                self.heads[str(scale)] = nn.Conv2d(out_ch, 1, 3, 1, 1, padding_mode=padding)
+                self.heads[str(scale)] = Conv2d(out_ch, 1, 3, 1, 1, padding_mode=padding)
             in_ch = out_ch
         self._log_min = math.log(self.min_depth)
         self._log_range = math.log(self.max_depth) - math.log(self.min_depth)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 # ImageNet-like statistics; networks take images in [0, 1] and normalise internally so that
 # callers (training, inference, exported models) never need to know them.
@@ -25,6 +26,31 @@ def check_padding(padding: str) -> str:
     return padding
 
 
+def replicate_pad(x: torch.Tensor, pad: int) -> torch.Tensor:
+    """``(B, C, H, W)`` -> ``(B, C, H + 2 pad, W + 2 pad)``, the border filled with the edge values
+    (``F.pad(x, [pad] * 4, mode="replicate")``), built from slices and concatenation."""
+    top, bottom = x[:, :, :1].expand(-1, -1, pad, -1), x[:, :, -1:].expand(-1, -1, pad, -1)
+    x = torch.cat([top, x, bottom], 2)
+    left, right = x[..., :1].expand(-1, -1, -1, pad), x[..., -1:].expand(-1, -1, -1, pad)
+    return torch.cat([left, x, right], 3)
+
+
+class Conv2d(nn.Conv2d):
+    """``nn.Conv2d`` (same parameters and state-dict keys) whose replicate padding compiles.
+
+    Under ``torch.compile`` the padding is :func:`replicate_pad`: inductor fuses it into the
+    neighbouring kernels, and the fake kernel of ``aten.replication_pad2d_backward`` reports NCHW
+    strides for channels_last inputs, which fails inductor's stride check (torch 2.13). Eager
+    keeps ``replication_pad2d``, one pass instead of two concatenations (0.54 against 0.71 s a
+    cpu-preset training step, measured).
+    """
+
+    def _conv_forward(self, input, weight, bias):
+        if self.padding_mode == "replicate" and torch.compiler.is_compiling() and len(set(self.padding)) == 1:
+            return F.conv2d(replicate_pad(input, self.padding[0]), weight, bias, self.stride, 0, self.dilation, self.groups)
+        return super()._conv_forward(input, weight, bias)
+
+
 def conv(
     in_ch: int, out_ch: int, kernel: int, stride: int, act: type[nn.Module], norm: str = "none", padding: str = "zeros"
 ) -> nn.Sequential:
@@ -40,7 +66,7 @@ def conv(
     if norm not in ("none", "batch"):
         raise ValueError(f"norm must be 'none' or 'batch', got {norm!r}")
     batch = norm == "batch"
-    layers = [nn.Conv2d(in_ch, out_ch, kernel, stride, padding=kernel // 2, bias=not batch, padding_mode=check_padding(padding))]
+    layers = [Conv2d(in_ch, out_ch, kernel, stride, padding=kernel // 2, bias=not batch, padding_mode=check_padding(padding))]
     if batch:
         layers.append(nn.BatchNorm2d(out_ch))
     return nn.Sequential(*layers, act(inplace=True))

@@ -1,17 +1,18 @@
 """One optimisation step of UnDeepVO, eager or compiled: the trainer and the training bench share it.
 
-The fast path compiles the whole loss with ``torch.compile`` (inductor). On a 2-core CPU the loss
-is hundreds of small element-wise, SSIM and sampling ops that each read and write whole images;
-fused, it costs a fraction, and what is optimised does not change (the compiled loss matches eager
-to float32 rounding, see ``tests/test_step.py``). The networks stay eager: they are convolutions
-that oneDNN already runs well, compiling them doubled the compile time, and with the
-mirror-equivariant pose network inductor's backward failed a stride check (torch 2.13).
+The fast path compiles the whole loss and both networks with ``torch.compile`` (inductor). On a
+2-core CPU the loss is hundreds of small element-wise, SSIM and sampling ops that each read and
+write whole images; fused, it costs a fraction, and what is optimised does not change (the compiled
+step matches eager to float32 rounding, see ``tests/test_step.py``). In the networks, oneDNN runs
+the convolutions either way; compiling fuses the BatchNorm, activation and padding around them
+(cpu preset, bf16, Zen 4, interleaved: 0.559 -> 0.493 s a step over the compiled loss alone).
 
-Compilation happens at the first call and takes 2-4 minutes on 2 cores (less with inductor's
-on-disk cache from an earlier run). The loss stacks the pairs that share a computation along the
-batch (losses/undeepvo.py): a quarter of the ops, and half the compile time (251 -> 122 s on a Zen 4,
-same step time). When it fails (no C++ compiler, an unsupported backend), the step
-warns once and runs eagerly: a missing compiler never stops training.
+Compilation happens at the first call: on 2 cores about 2 minutes for the loss and 3 more for the
+networks with a cold inductor cache (most of it gcc), far less with the on-disk cache of an earlier
+run. The loss stacks the pairs that share a computation along the batch (losses/undeepvo.py): a
+quarter of the ops, and half its compile time (251 -> 122 s on a Zen 4, same step time). When
+compiling fails (no C++ compiler, an unsupported backend), the step warns once and runs eagerly:
+a missing compiler never stops training.
 """
 
 from __future__ import annotations
@@ -65,7 +66,7 @@ class TrainStep:
         precision: "fp32", "bf16" or "fp16" (autocast of the networks; the loss is always fp32).
         dist: process-group info (every rank must agree on skipping a non-finite step).
         grad_clip: max global gradient norm, or None.
-        compile: compile the loss (see the module docstring).
+        compile: compile the loss and ``network`` (see the module docstring).
 
     Call it with a batch of ``(B, 3, H, W)`` images under :data:`IMAGE_KEYS` plus ``K`` ``(B, 3, 3)``
     and ``baseline`` ``(B,)``; it returns ``(applied, total, terms, visuals, depths)``.
@@ -82,11 +83,14 @@ class TrainStep:
         # dynamic=False: one graph per image size. A second size in one process (the bench times both
         # presets) otherwise turns on automatic dynamic shapes, which inductor failed on (torch 2.13).
         self._loss = torch.compile(loss_fn, dynamic=False) if self.compiled else loss_fn
+        # The wrapper shares the module's parameters; under DDP, compiling the wrapper keeps its
+        # gradient hooks (torch's DDPOptimizer splits the graph at the gradient buckets).
+        self._network = torch.compile(network, dynamic=False) if self.compiled else network
 
     def compute_loss(self, batch: dict):
         """``(total, terms, visuals, depths)`` for ``batch``, with gradients."""
         with autocast_context(self.precision, self.dist.device.type):
-            depths, poses = self.network(batch)
+            depths, poses = self._network(batch)
         images = {k: batch[k] for k in IMAGE_KEYS}
         total, terms, visuals = self._loss(images, depths, poses, batch["K"], batch["baseline"])
         return total, terms, visuals, depths
@@ -105,7 +109,7 @@ class TrainStep:
                 stacklevel=3,
             )
             self.compiled = False
-            self._loss = self.loss_fn
+            self._loss, self._network = self.loss_fn, self.network
             self.optimizer.zero_grad(set_to_none=True)
             result = self.compute_loss(batch)
             self.scaler.scale(result[0]).backward()
