@@ -26,12 +26,14 @@ def check_padding(padding: str) -> str:
     return padding
 
 
-def replicate_pad(x: torch.Tensor, pad: int) -> torch.Tensor:
-    """``(B, C, H, W)`` -> ``(B, C, H + 2 pad, W + 2 pad)``, the border filled with the edge values
-    (``F.pad(x, [pad] * 4, mode="replicate")``), built from slices and concatenation."""
-    top, bottom = x[:, :, :1].expand(-1, -1, pad, -1), x[:, :, -1:].expand(-1, -1, pad, -1)
+def replicate_pad(x: torch.Tensor, pad_h: int, pad_w: int | None = None) -> torch.Tensor:
+    """``(B, C, H, W)`` -> ``(B, C, H + 2 pad_h, W + 2 pad_w)`` (``pad_w`` defaults to ``pad_h``), the
+    border filled with the edge values (``F.pad(x, [pad_w, pad_w, pad_h, pad_h], mode="replicate")``),
+    built from slices and concatenation."""
+    pad_w = pad_h if pad_w is None else pad_w
+    top, bottom = x[:, :, :1].expand(-1, -1, pad_h, -1), x[:, :, -1:].expand(-1, -1, pad_h, -1)
     x = torch.cat([top, x, bottom], 2)
-    left, right = x[..., :1].expand(-1, -1, -1, pad), x[..., -1:].expand(-1, -1, -1, pad)
+    left, right = x[..., :1].expand(-1, -1, -1, pad_w), x[..., -1:].expand(-1, -1, -1, pad_w)
     return torch.cat([left, x, right], 3)
 
 
@@ -46,8 +48,9 @@ class Conv2d(nn.Conv2d):
     """
 
     def _conv_forward(self, input, weight, bias):
-        if self.padding_mode == "replicate" and torch.compiler.is_compiling() and len(set(self.padding)) == 1:
-            return F.conv2d(replicate_pad(input, self.padding[0]), weight, bias, self.stride, 0, self.dilation, self.groups)
+        if self.padding_mode == "replicate" and torch.compiler.is_compiling():
+            padded = replicate_pad(input, *self.padding)  # padding is (pad_h, pad_w)
+            return F.conv2d(padded, weight, bias, self.stride, 0, self.dilation, self.groups)
         return super()._conv_forward(input, weight, bias)
 
 

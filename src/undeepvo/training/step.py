@@ -26,6 +26,7 @@ from undeepvo.models.undeepvo import IMAGE_KEYS
 from undeepvo.training.distributed import DistInfo, all_finite
 from undeepvo.utils.precision import autocast_context
 
+
 def as_layout(batch: dict, channels_last: bool) -> dict:
     """``batch`` with its images (:data:`IMAGE_KEYS`, ``(B, 3, H, W)``) in the memory layout of
     ``train.channels_last``; other entries unchanged."""
