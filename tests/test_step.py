@@ -14,7 +14,7 @@ from undeepvo.config import resolve_config
 from undeepvo.losses.undeepvo import TERMS, UnDeepVOLoss
 from undeepvo.models.undeepvo import UnDeepVO
 from undeepvo.training.distributed import DistInfo
-from undeepvo.training.step import TrainStep, should_compile
+from undeepvo.training.step import TrainStep, adam, should_compile
 
 CPU = DistInfo(rank=0, world_size=1, local_rank=0, device=torch.device("cpu"))
 
@@ -22,7 +22,7 @@ CPU = DistInfo(rank=0, world_size=1, local_rank=0, device=torch.device("cpu"))
 def _step(config, compile: bool, model=None):
     torch.manual_seed(0)
     model = model if model is not None else UnDeepVO(config).train()
-    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    optimizer = adam(model.parameters(), config["train"])  # the trainer's optimizer
     scaler = torch.amp.GradScaler("cpu", enabled=False)
     step = TrainStep(model, model, UnDeepVOLoss(config["loss"]), optimizer, scaler, precision="fp32", dist=CPU,
                      grad_clip=None, compile=compile)

@@ -17,7 +17,7 @@ import torch
 from undeepvo.config import resolve_config
 from undeepvo.errors import CheckpointError, ConfigError, TrainingDiverged
 from undeepvo.models.checkpoint import load_checkpoint
-from undeepvo.training.trainer import Trainer, step_lr_factor, train
+from undeepvo.training.trainer import BudgetPlan, Trainer, count_halvings, step_lr_factor, train
 
 TINY = [
     "data.size=[64, 32]",
@@ -64,6 +64,45 @@ def test_lr_schedule_halves_every_fifth():
     assert [step_lr_factor(s, 100) for s in (0, 19, 20, 39, 40, 99)] == [1, 1, 0.5, 0.5, 0.25, 0.5**4]
 
 
+def test_counted_halvings_are_the_paper_schedule_for_a_fixed_length_and_never_undone():
+    done = 0
+    for step in range(1, 101):
+        done = count_halvings(step, 100, done)
+        assert 0.5**done == step_lr_factor(step, 100)
+    assert count_halvings(50, 200, done=2) == 2  # lengthened 100 -> 200 at step 50: the LR stays at 1/4
+    assert count_halvings(50, 100, done=1) == 2  # shortened: the halving now passed happens at once
+
+
+def test_time_budget_follows_a_speed_change_late_in_the_run(monkeypatch):
+    """The host slows from 0.47 to 0.55 s/step at step 3,000 of a 55-minute run (measured on the
+    seed-0 acceptance run). A plan frozen at step 300 plans 6,638 steps here, and the run stops
+    after 6,110 (92 %), its last halving at 87 % of them; replanning to the end lands the run on
+    its plan, the last halving at 80 % of the steps the run really made."""
+    import types
+
+    from undeepvo.training import trainer as trainer_module
+
+    clock = {"t": 0.0}
+    monkeypatch.setattr(trainer_module, "time", types.SimpleNamespace(perf_counter=lambda: clock["t"]))
+    plan = BudgetPlan(minutes=55, start_time=0.0)
+    clock["t"] = 180.0  # compiling, inside the first step
+    step, total, done, lrs, last_halving = 0, None, 0, [], None
+    while not plan.over():
+        clock["t"] += 0.47 if step < 3000 else 0.55
+        step += 1
+        total = plan.observe(step, total)
+        new = count_halvings(step, total, done) if total else 0
+        if new > done:
+            last_halving = step
+        done = new
+        lrs.append(0.5**done)
+        if total and step >= total:
+            break
+    assert all(a >= b for a, b in zip(lrs, lrs[1:]))  # the LR never went back up
+    assert done == 4 and abs(total - step) <= 2
+    assert last_halving == pytest.approx(0.8 * step, rel=0.01)
+
+
 def test_time_budget_is_replanned_after_the_slow_first_steps(tiny_kitti, tmp_path, monkeypatch):
     """A --minutes run plans its LR schedule from the first steps, which are the slowest. A fake
     clock (6 steps at 0.25 s, then 0.125 s) shows the plan is corrected while the LR is unchanged:
@@ -85,7 +124,7 @@ def test_time_budget_is_replanned_after_the_slow_first_steps(tiny_kitti, tmp_pat
     config = tiny(tiny_kitti, "train.val_every=0", "train.checkpoint_every=100000", "train.log_every=100000", "train.image_every=0")
     summary = train(config, tmp_path / "run", minutes=0.25, progress=False)
     # Re-planned at step 20 from the speed of steps 7-20: 20 + (15 - 3.25) / 0.125 = 114 steps,
-    # which end exactly at the deadline. (At step 100 the first LR halving has passed: no change.)
+    # which end exactly at the deadline (the replan at step 100 keeps that total).
     assert summary["total_steps"] == 114 and summary["step"] == 114
 
 

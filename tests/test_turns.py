@@ -71,14 +71,15 @@ def test_a_pause_inside_a_turn_merges_but_a_turn_the_other_way_splits():
 def test_wrong_sign_and_wrong_size_are_reported_separately():
     gt = drive(PLAN)
     mirrored = drive([(n, -deg) for n, deg in PLAN])
-    halved = drive([(n, deg / 2) for n, deg in PLAN])
+    smaller = drive([(n, deg * 0.6) for n, deg in PLAN])
     wrong = turn_table(gt, mirrored)
-    assert not any(r["sign_correct"] for r in wrong)
+    assert not any(r["sign_correct"] for r in wrong) and {r["direction"] for r in wrong} == {"wrong"}
     assert all(abs(r["size_error_pct"]) < 1e-6 for r in wrong)  # right size, wrong way
-    small = turn_table(gt, halved)
-    assert all(r["sign_correct"] for r in small)
-    np.testing.assert_allclose([r["size_error_pct"] for r in small], -50.0, atol=1e-6)
-    assert turn_summary(wrong) == {"turns": 3, "sign_correct": 0, "mean_abs_size_error_pct": pytest.approx(0.0, abs=1e-6)}
+    small = turn_table(gt, smaller)
+    assert all(r["sign_correct"] for r in small)  # 60 % of the turn is still taking it
+    np.testing.assert_allclose([r["size_error_pct"] for r in small], -40.0, atol=1e-6)
+    assert turn_summary(wrong) == {"turns": 3, "sign_correct": 0, "missed": 0,
+                                   "mean_abs_size_error_pct": pytest.approx(0.0, abs=1e-6)}
     text = format_turn_table(wrong)
     assert text.count("WRONG") == 3 and "0 of 3 turns" in text
 
@@ -87,8 +88,21 @@ def test_a_still_estimate_is_never_sign_correct():
     gt = drive(PLAN)
     still = np.tile(np.eye(4), (len(gt), 1, 1))
     rows = turn_table(gt, still)
-    assert not any(r["sign_correct"] for r in rows)
+    assert not any(r["sign_correct"] for r in rows) and {r["direction"] for r in rows} == {"missed"}
     np.testing.assert_allclose([r["size_error_pct"] for r in rows], -100.0)
+
+
+def test_a_tiny_turn_of_the_right_sign_is_missed_not_right():
+    # The demo's pose network turned -0.6 deg at a -91 deg corner: the sign matched, the plot was straight.
+    gt = drive(PLAN)
+    rows = turn_table(gt, drive([(n, deg * 0.01) for n, deg in PLAN]))
+    assert [r["direction"] for r in rows] == ["missed"] * 3 and not any(r["sign_correct"] for r in rows)
+    assert turn_summary(rows)["missed"] == 3
+    text = format_turn_table(rows)
+    assert text.count("MISSED") == 3 and "0 of 3 turns in the right direction (3 missed" in text
+    # Just under / just over half the GT turn: the boundary is MIN_TURN_FRACTION.
+    assert {r["direction"] for r in turn_table(gt, drive([(n, deg * 0.45) for n, deg in PLAN]))} == {"missed"}
+    assert {r["direction"] for r in turn_table(gt, drive([(n, deg * 0.55) for n, deg in PLAN]))} == {"right"}
 
 
 def test_refuses_mismatched_inputs():

@@ -43,14 +43,14 @@ def build_train_step(config: dict, compile: bool, precision: str | None = None, 
     this machine) and ``train.channels_last`` (feed such a step :func:`~undeepvo.training.step.as_layout` batches)."""
     from undeepvo.losses.undeepvo import UnDeepVOLoss
     from undeepvo.models.undeepvo import UnDeepVO
-    from undeepvo.training.step import TrainStep
+    from undeepvo.training.step import TrainStep, adam
 
     torch.manual_seed(0)
     model = UnDeepVO(config).train()
     tcfg = config["train"]
     if tcfg["channels_last"] if channels_last is None else channels_last:
         model = model.to(memory_format=torch.channels_last)
-    optimizer = torch.optim.Adam(model.parameters(), lr=tcfg["lr"], betas=tuple(tcfg["betas"]))
+    optimizer = adam(model.parameters(), tcfg)
     scaler = torch.amp.GradScaler("cpu", enabled=False)
     cpu = DistInfo(rank=0, world_size=1, local_rank=0, device=torch.device("cpu"))
     precision = precision or resolve_precision(tcfg["precision"], "cpu")

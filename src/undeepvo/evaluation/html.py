@@ -262,6 +262,10 @@ def per_length_table(result: dict, source: str) -> str:
                          "relative error per segment length, all sequences pooled")
 
 
+_DIRECTION_CELL = {"right": '<span class="ok">ok</span>', "missed": '<span class="bad">missed</span>',
+                   "wrong": '<span class="bad">wrong way</span>'}
+
+
 def turns_section(rows: list[dict], name: str, source: str = "", prefix: str = "") -> str:
     """The turns of the GT drive and what the estimate made of each.
 
@@ -269,7 +273,7 @@ def turns_section(rows: list[dict], name: str, source: str = "", prefix: str = "
         rows: :func:`~undeepvo.evaluation.turns.turn_table`'s rows. source, prefix: where they are
             stored (``prefix/<row>/<key>`` inside ``source``); empty when they are not.
     """
-    from undeepvo.evaluation.turns import MIN_TURN_DEG, turn_summary
+    from undeepvo.evaluation.turns import MIN_TURN_DEG, summary_line, turn_summary
 
     summary = turn_summary(rows)
     title = f"<h3>Turns of sequence {esc(name)}</h3>"
@@ -280,9 +284,9 @@ def turns_section(rows: list[dict], name: str, source: str = "", prefix: str = "
         return Num(rows[i][key], digits, source, f"{prefix}/{i}/{key}" if source else "")
 
     cells = [[f"{r['start_frame']}-{r['end_frame']}", n(i, "frames", 0), n(i, "gt_deg"), n(i, "est_deg"),
-              '<span class="ok">ok</span>' if r["sign_correct"] else '<span class="bad">wrong way</span>',
+              _DIRECTION_CELL[r["direction"]],
               n(i, "size_error_pct")] for i, r in enumerate(rows)]
-    caption = (f"{summary['sign_correct']} of {summary['turns']} turns in the right direction; heading change "
+    caption = (f"{summary_line(summary)}; heading change "
                "in degrees, positive = right turn; size error = 100 (|est| - |GT|) / |GT|")
     return title + metrics_table(["frames", "length", "GT (deg)", "estimate (deg)", "direction", "size error (%)"],
                                  cells, f"turns-{name}", caption)

@@ -14,6 +14,12 @@ direction: the per-frame heading rate (smoothed over ``smooth_frames``) is at le
 ``min_rate_deg`` in magnitude with one sign, allowing pauses of up to ``max_gap_frames``
 frames, and the heading changes by at least ``min_turn_deg`` in all. Rates are per frame
 (KITTI and the synthetic world are 10 Hz: 0.1 deg/frame = 1 deg/s).
+
+The estimate's turn is then ``right`` (same sign, and at least :data:`MIN_TURN_FRACTION` of the
+GT's size), ``missed`` (same sign but smaller) or ``wrong`` (the other way). Why "missed": a
+pose network that predicts almost no rotation (-0.6 deg at a -91 deg corner) has the right sign
+by chance of noise, and a sign-only count called that turn right while the plot showed a
+straight line.
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ MIN_TURN_DEG = 20.0
 MIN_RATE_DEG = 0.1  # per frame: below this the car drives straight (GT noise is ~0.01 deg/frame)
 SMOOTH_FRAMES = 5
 MAX_GAP_FRAMES = 10
+MIN_TURN_FRACTION = 0.5  # an estimate turning less than half the GT's angle has missed the turn
 
 
 def _check_poses(poses, name: str) -> np.ndarray:
@@ -118,7 +125,8 @@ def turn_table(
 
             {"start_frame", "end_frame", "frames",   # inclusive range, and end - start
              "gt_deg", "est_deg",                      # heading change; > 0 is a right turn
-             "sign_correct",                           # bool: the estimate turns the same way
+             "direction",                              # "right", "missed" or "wrong" (module docstring)
+             "sign_correct",                           # bool: direction == "right"
              "size_error_pct"}                         # 100 (|est| - |gt|) / |gt|: size, whatever the sign
     """
     gt = _check_poses(gt_poses, "gt_poses")
@@ -130,26 +138,46 @@ def turn_table(
     for start, end in find_turns(gt, min_turn_deg, **find_options):
         gt_deg = float(gt_heading[end] - gt_heading[start])
         est_deg = float(est_heading[end] - est_heading[start])
+        if est_deg * gt_deg < 0:
+            direction = "wrong"
+        elif abs(est_deg) < MIN_TURN_FRACTION * abs(gt_deg):
+            direction = "missed"
+        else:
+            direction = "right"
         rows.append({
             "start_frame": start,
             "end_frame": end,
             "frames": end - start,
             "gt_deg": gt_deg,
             "est_deg": est_deg,
-            "sign_correct": bool(np.sign(est_deg) == np.sign(gt_deg)),
+            "direction": direction,
+            "sign_correct": direction == "right",
             "size_error_pct": 100.0 * (abs(est_deg) - abs(gt_deg)) / abs(gt_deg),
         })
     return rows
 
 
 def turn_summary(rows: list[dict]) -> dict:
-    """``{"turns", "sign_correct", "mean_abs_size_error_pct"}`` of :func:`turn_table` rows
-    (the mean is NaN without turns)."""
+    """``{"turns", "sign_correct", "missed", "mean_abs_size_error_pct"}`` of :func:`turn_table`
+    rows: counts of turns taken the right way and of turns missed (see the module docstring); the
+    mean is NaN without turns."""
     return {
         "turns": len(rows),
         "sign_correct": sum(r["sign_correct"] for r in rows),
+        "missed": sum(r["direction"] == "missed" for r in rows),
         "mean_abs_size_error_pct": float(np.mean([abs(r["size_error_pct"]) for r in rows])) if rows else float("nan"),
     }
+
+
+_VERDICT = {"right": "ok", "missed": "MISSED", "wrong": "WRONG"}
+
+
+def summary_line(summary: dict) -> str:
+    """``"7 of 10 turns in the right direction (2 missed: under half the GT's size)"``."""
+    line = f"{summary['sign_correct']} of {summary['turns']} turns in the right direction"
+    if summary["missed"]:
+        line += f" ({summary['missed']} missed: under {MIN_TURN_FRACTION:.0%} of the GT's size)"
+    return line
 
 
 def format_turn_table(rows: list[dict], title: str = "") -> str:
@@ -160,8 +188,7 @@ def format_turn_table(rows: list[dict], title: str = "") -> str:
     for r in rows:
         lines.append(
             f"{r['start_frame']:>6}-{r['end_frame']:<6}{r['gt_deg']:>10.1f}{r['est_deg']:>11.1f}"
-            f"{'ok' if r['sign_correct'] else 'WRONG':>7}{r['size_error_pct']:>14.1f}"
+            f"{_VERDICT[r['direction']]:>7}{r['size_error_pct']:>14.1f}"
         )
-    summary = turn_summary(rows)
-    lines.append(f"{summary['sign_correct']} of {summary['turns']} turns in the right direction")
+    lines.append(summary_line(turn_summary(rows)))
     return "\n".join(lines)

@@ -35,6 +35,14 @@ def as_layout(batch: dict, channels_last: bool) -> dict:
     return {k: v.contiguous(memory_format=torch.channels_last) if k in IMAGE_KEYS else v for k, v in batch.items()}
 
 
+def adam(parameters, train_config: dict) -> torch.optim.Adam:
+    """The paper's optimizer (Adam, ``train.lr``, ``train.betas``), in its fused implementation:
+    one kernel over all parameters instead of several per tensor. Same update to float32 rounding
+    (7e-9 apart after 30 steps), 10.0 -> 2.7 ms a step for the cpu preset's 2.9 M parameters and
+    94 -> 24 ms for the paper preset's 36 M (2-core Zen 4)."""
+    return torch.optim.Adam(parameters, lr=train_config["lr"], betas=tuple(train_config["betas"]), fused=True)
+
+
 COMPILE_CHOICES = ("auto", True, False)
 # "auto" compiles runs of at least this many steps (or budgets of at least this many minutes):
 # below that, the minutes of compilation are not won back. Measured on 2 idle cores, cpu preset

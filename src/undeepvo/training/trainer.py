@@ -28,19 +28,37 @@ from undeepvo.training.distributed import DistInfo, barrier, cleanup, init_distr
 from undeepvo.training.interrupt import StopSignals, interrupted
 from undeepvo.training.run_folder import check_run_folder, clear_run_folder, with_absolute_paths
 from undeepvo.training.sampler import ResumableDistributedSampler
-from undeepvo.training.step import TrainStep, as_layout, should_compile
+from undeepvo.training.step import TrainStep, adam, as_layout, should_compile
 from undeepvo.utils.precision import resolve_precision
 from undeepvo.utils.progress import Progress
 
 
-# Measured steps after which a time-budgeted run (re)plans its total number of steps.
+# Measured steps after which a time-budgeted run (re)plans its total number of steps; after the
+# last of them it replans every REPLAN_EVERY steps, from the speed of the last REPLAN_WINDOW.
 REPLAN_AT = (6, 20, 100, 300)
+REPLAN_EVERY = 200
+REPLAN_WINDOW = 600
 
 
 def step_lr_factor(step: int, total_steps: int, every: float = 0.2) -> float:
     """The paper's schedule: the learning rate halves every ``every * total_steps`` iterations."""
-    period = max(1, int(round(total_steps * every)))
-    return 0.5 ** (step // period)
+    return 0.5 ** (step // halving_period(total_steps, every))
+
+
+def halving_period(total_steps: int, every: float = 0.2) -> int:
+    """Steps between two LR halvings of a ``total_steps`` schedule."""
+    return max(1, int(round(total_steps * every)))
+
+
+def count_halvings(step: int, total_steps: int, done: int, every: float = 0.2) -> int:
+    """LR halvings after ``step`` of a schedule whose planned length may change (time budgets).
+
+    For a fixed ``total_steps`` this is :func:`step_lr_factor`'s count, ``step // period``. When
+    a replan shortens the schedule, the halvings it has now passed happen at once; when one
+    lengthens it, the ``done`` halvings stay done (the LR never goes back up) and the later ones
+    move out.
+    """
+    return max(done, step // halving_period(total_steps, every))
 
 
 def resolve_sequences(root: Path, config: dict) -> tuple[list[str], list[str]]:
@@ -86,17 +104,20 @@ class BudgetPlan:
 
     The LR schedule needs a length from the first steps, but those are the slowest (allocator and
     thread warm-up, compilation): planned from steps 3-6 only, a 58-minute budget ended after 42.
-    So the plan is remade from the speed since the last plan at each step of :data:`REPLAN_AT`,
-    for as long as the LR is still at its first value (the schedule stays the paper's). Elapsed
-    time, compilation included, is taken off the budget.
+    And the speed drifts later on (a shared host's 0.47 s/step became 0.55 after 3,000 steps): a
+    plan frozen at step 300 overshot by 12 %, and the run stopped at 89 % of its schedule, with
+    half the planned steps at the last LR. So the plan is remade at each step of
+    :data:`REPLAN_AT` (from the speed since the last plan), then every :data:`REPLAN_EVERY` steps
+    (from the speed of the last :data:`REPLAN_WINDOW`), up to the end. Elapsed time, compilation
+    included, is taken off the budget. A new total moves only the halvings still to come
+    (:class:`Trainer` counts the ones done), so the LR never goes back up.
     """
 
-    def __init__(self, minutes: float, start_time: float, lr_halvings_every: float):
+    def __init__(self, minutes: float, start_time: float):
         self.seconds = minutes * 60.0
         self.start_time = start_time
-        self.lr_halvings_every = lr_halvings_every
         self.measured = 0  # applied steps seen by observe()
-        self.window: tuple[float, int] | None = None  # (time, measured steps) at the last plan
+        self.marks: list[tuple[float, int]] = []  # (time, measured steps) at step 2 and each plan
 
     def over(self) -> bool:
         return time.perf_counter() >= self.start_time + self.seconds
@@ -105,17 +126,17 @@ class BudgetPlan:
         """After each applied step: the (re)planned total, or ``total_steps`` unchanged."""
         self.measured += 1
         if self.measured == 2:
-            self.window = (time.perf_counter(), 2)  # the first step (warm-up, compiling) is not a speed
-        if self.measured not in REPLAN_AT:
+            self.marks.append((time.perf_counter(), 2))  # the first step (warm-up, compiling) is not a speed
+        late = self.measured > REPLAN_AT[-1] and (self.measured - REPLAN_AT[-1]) % REPLAN_EVERY == 0
+        if self.measured not in REPLAN_AT and not late:
             return total_steps
         now = time.perf_counter()
-        per_step = (now - self.window[0]) / (self.measured - self.window[1])
-        self.window = (now, self.measured)
+        # Early plans use the speed since the last plan; late ones the oldest mark in the window.
+        since = self.marks[-1] if not late else next(m for m in self.marks if self.measured - m[1] <= REPLAN_WINDOW)
+        per_step = (now - since[0]) / (self.measured - since[1])
+        self.marks.append((now, self.measured))
         remaining = self.seconds - (now - self.start_time)
-        planned = step + max(1, int(remaining / per_step))
-        if total_steps is None or step < planned * self.lr_halvings_every:
-            return planned
-        return total_steps
+        return step + max(1, int(remaining / per_step))
 
 
 class Trainer:
@@ -161,6 +182,7 @@ class Trainer:
         self.precision = resolve_precision(self.tcfg["precision"], self.dist.device.type)
         self.step, self.epoch, self.epoch_step, self.bad_steps = 0, 0, 0, 0
         self.total_steps: int | None = None
+        self.lr_halvings = 0  # LR halvings done so far (the LR is lr * 0.5**lr_halvings)
         self.last_val: dict = {}
         self._val_cache: dict = {}  # resized validation frames, kept between validations
         torch.manual_seed(self.tcfg["seed"])
@@ -237,10 +259,10 @@ class Trainer:
             self.ddp = DDP(self.model, device_ids=[dev.index] if dev.type == "cuda" else None, find_unused_parameters=unused)
         else:
             self.ddp = self.model
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.tcfg["lr"], betas=tuple(self.tcfg["betas"]))
+        self.optimizer = adam(self.model.parameters(), self.tcfg)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer,
-            lambda step: step_lr_factor(step, self.total_steps, self.tcfg["lr_halvings_every"]) if self.total_steps else 1.0,
+            lambda step: 0.5**self.lr_halvings,  # counted in _count_step: a replanned total moves later halvings only
         )
         self.scaler = torch.amp.GradScaler(dev.type, enabled=self.precision == "fp16")
         self._build_step(compile=False)  # run() compiles once it knows the run's length
@@ -253,6 +275,9 @@ class Trainer:
         self.step, self.epoch, self.epoch_step = payload["step"], payload["epoch"], payload["epoch_step"]
         self.bad_steps = payload["bad_steps"]
         self.total_steps = payload["total_steps"]
+        # Checkpoints before the count was stored had fixed schedules: step_lr_factor's count.
+        period = halving_period(self.total_steps, self.tcfg["lr_halvings_every"]) if self.total_steps else None
+        self.lr_halvings = payload.get("lr_halvings", self.step // period if period else 0)
         self.last_val = payload.get("val", {})
         rng = payload["rng"]
         torch.set_rng_state(rng["torch"])
@@ -275,6 +300,7 @@ class Trainer:
             "epoch": self.epoch,
             "epoch_step": self.epoch_step,
             "total_steps": self.total_steps,
+            "lr_halvings": self.lr_halvings,
             "bad_steps": self.bad_steps,
             "val": self.last_val,
             "rng": {
@@ -324,7 +350,7 @@ class Trainer:
         self._plan_length(steps, minutes)
         if should_compile(self.tcfg["compile"], self.total_steps, minutes):
             self._build_step(compile=True)
-        budget = BudgetPlan(minutes, self._start_time, self.tcfg["lr_halvings_every"]) if minutes is not None else None
+        budget = BudgetPlan(minutes, self._start_time) if minutes is not None else None
         replan = budget is not None and self.total_steps is None
         bar = Progress(self.total_steps, "train", unit="step", enabled=self.show_progress)
         bar.n = self.step
@@ -377,7 +403,9 @@ class Trainer:
     def _plan_length(self, steps: int | None, minutes: float | None) -> None:
         """Set the schedule's length: ``steps``, else ``train.epochs``; a time budget plans it later."""
         if steps is not None:
-            self.total_steps = int(steps)  # also extends (or shortens) a resumed run's schedule
+            # Also extends (or shortens) a resumed run's schedule, laid anew over the new length.
+            self.total_steps = int(steps)
+            self.lr_halvings = self.step // halving_period(self.total_steps, self.tcfg["lr_halvings_every"])
         elif self.total_steps is None and minutes is None:
             self.total_steps = int(self.tcfg["epochs"]) * self.steps_per_epoch
         # Otherwise: a resumed run keeps its planned total; a fresh run with a time budget plans
@@ -404,6 +432,8 @@ class Trainer:
             return False
         self.step += 1
         self.bad_steps = 0
+        if self.total_steps:
+            self.lr_halvings = count_halvings(self.step, self.total_steps, self.lr_halvings, self.tcfg["lr_halvings_every"])
         self.scheduler.step()
         return True
 
