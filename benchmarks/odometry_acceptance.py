@@ -26,7 +26,7 @@ from undeepvo.cli import main as cli
 CRITERIA = {
     "t_rel (%)": ("<=", 8.0),
     "r_rel (deg/100 m)": ("<=", 3.0),
-    "turn signs right": ("==", 1.0),
+    "turns right (>= half the GT angle)": ("==", 1.0),
     "turn size error (max %)": ("<=", 30.0),
     "Sim(3) scale": ("in", (0.95, 1.05)),
     "depth Abs Rel": ("<=", 0.12),
@@ -131,7 +131,7 @@ def summarise(odom: dict, depth: dict, args, log: list[str], run_dir: Path, pose
     values = {
         "t_rel (%)": pooled["t_rel"],
         "r_rel (deg/100 m)": pooled["r_rel"],
-        "turn signs right": sum(t["sign_correct"] for t in turns) / max(1, len(turns)),
+        "turns right (>= half the GT angle)": sum(t["sign_correct"] for t in turns) / max(1, len(turns)),
         "turn size error (max %)": max((abs(t["size_error_pct"]) for t in turns), default=0.0),
         "Sim(3) scale": [v for v in pooled["ate"]["sim3"]["scales"].values()],
         "depth Abs Rel": [d["abs_rel"] for d in depth.values()],

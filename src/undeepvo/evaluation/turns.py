@@ -173,7 +173,7 @@ _VERDICT = {"right": "ok", "missed": "MISSED", "wrong": "WRONG"}
 
 
 def summary_line(summary: dict) -> str:
-    """``"7 of 10 turns in the right direction (2 missed: under half the GT's size)"``."""
+    """``"7 of 10 turns in the right direction (2 missed: under 50% of the GT's size)"``."""
     line = f"{summary['sign_correct']} of {summary['turns']} turns in the right direction"
     if summary["missed"]:
         line += f" ({summary['missed']} missed: under {MIN_TURN_FRACTION:.0%} of the GT's size)"
@@ -182,7 +182,7 @@ def summary_line(summary: dict) -> str:
 
 def format_turn_table(rows: list[dict], title: str = "") -> str:
     """The rows of :func:`turn_table` as a text table (heading changes in degrees, + = right)."""
-    header = f"{'frames':>13}{'GT (deg)':>10}{'est (deg)':>11}{'sign':>7}{'size err (%)':>14}"
+    header = f"{'frames':>13}{'GT (deg)':>10}{'est (deg)':>11}{'turn':>7}{'size err (%)':>14}"
     lines = [title] if title else []
     lines += [header]
     for r in rows:
