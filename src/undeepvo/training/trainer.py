@@ -276,8 +276,8 @@ class Trainer:
         self.bad_steps = payload["bad_steps"]
         self.total_steps = payload["total_steps"]
         # Checkpoints before the count was stored had fixed schedules: step_lr_factor's count.
-        period = halving_period(self.total_steps, self.tcfg["lr_halvings_every"]) if self.total_steps else None
-        self.lr_halvings = payload.get("lr_halvings", self.step // period if period else 0)
+        fixed = count_halvings(self.step, self.total_steps, 0, self.tcfg["lr_halvings_every"]) if self.total_steps else 0
+        self.lr_halvings = payload.get("lr_halvings", fixed)
         self.last_val = payload.get("val", {})
         rng = payload["rng"]
         torch.set_rng_state(rng["torch"])
@@ -405,7 +405,7 @@ class Trainer:
         if steps is not None:
             # Also extends (or shortens) a resumed run's schedule, laid anew over the new length.
             self.total_steps = int(steps)
-            self.lr_halvings = self.step // halving_period(self.total_steps, self.tcfg["lr_halvings_every"])
+            self.lr_halvings = count_halvings(self.step, self.total_steps, 0, self.tcfg["lr_halvings_every"])
         elif self.total_steps is None and minutes is None:
             self.total_steps = int(self.tcfg["epochs"]) * self.steps_per_epoch
         # Otherwise: a resumed run keeps its planned total; a fresh run with a time budget plans
