@@ -149,6 +149,7 @@ def test_2_train_overwrite_replaces_the_run_and_its_tensorboard_events(data, tra
     ("data.size=[64]", "data.size"),
     ("data.flip_prob=1.5", "data.flip_prob"),
     ("model.min_depth=1000", "model.min_depth"),  # above max_depth of every preset (cpu: 400)
+    ("model.pose_head_activation=tanh", "model.pose_head_activation"),
 ])
 def test_4_bad_set_values_are_refused_before_anything_is_written(data, tmp_path, capsys, item, key):
     out = tmp_path / "run"

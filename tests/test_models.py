@@ -86,6 +86,23 @@ def test_padding_comes_from_the_config_and_old_configs_default_to_zeros():
         DepthNet((64, 32), padding="reflect")
 
 
+def test_pose_head_activation_comes_from_the_config_and_old_configs_keep_relu():
+    def head_activations(net):
+        return {type(m).__name__ for head in (net.translation_head, net.rotation_head) for m in head if not isinstance(m, nn.Linear)}
+
+    config = resolve_config("cpu", overrides=["model.pose_head_activation=elu"])
+    _, elu_net = build_models(config)
+    assert head_activations(elu_net) == {"ELU"}
+    assert {type(m).__name__ for m in elu_net.encoder.modules() if not isinstance(m, (nn.Sequential, nn.Conv2d))} >= {"ReLU"}
+    del config["model"]["pose_head_activation"]  # a checkpoint written before the option existed
+    _, old_net = build_models(complete_config(config))
+    assert head_activations(old_net) == {"ReLU"}
+    # Activations have no parameters: the state-dict keys do not depend on the choice.
+    assert list(elu_net.state_dict()) == list(old_net.state_dict())
+    with pytest.raises(ValueError, match="head_activation"):
+        PoseNet((64, 32), head_activation="tanh")
+
+
 def test_replicate_pad_is_torch_replicate_padding_in_both_layouts():
     import torch.nn.functional as F
 

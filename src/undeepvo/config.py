@@ -69,6 +69,8 @@ DEFAULT_CONFIG: dict = {
         # took 0 of 30 right turns of a held-out sequence the right way after 600 steps (all 78 left
         # turns right); the equivariant one took all 108 right (benchmarks/turn_sign_experiment.py).
         "pose_mirror_equivariant": True,
+        # Activation of the pose network's fully connected layers: "relu" (the paper) or "elu".
+        "pose_head_activation": "relu",
     },
     "loss": {
         "ssim_weight": 0.85,  # lambda_s: photometric = l_s (1 - SSIM) / 2 + (1 - l_s) L1
@@ -365,6 +367,7 @@ SCHEMA: dict[str, dict[str, Value]] = {
         "translation_scale": _POSITIVE,
         "rotation_scale": _POSITIVE,
         "pose_mirror_equivariant": _BOOL,
+        "pose_head_activation": _choice("relu", "elu"),
     },
     "loss": {
         "ssim_weight": _PROBABILITY,

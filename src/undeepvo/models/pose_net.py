@@ -26,6 +26,10 @@ FC_WIDTH = 512
 # (x -> -x): T -> M T M with M = diag(-1, 1, 1). Translation x flips; of R = Rz Ry Rx, the
 # rotations about y (yaw) and z (roll) flip and the one about x (pitch) stays.
 MIRROR_SIGNS = (-1.0, 1.0, 1.0, 1.0, -1.0, -1.0)
+# The fully connected layers' activation (``model.pose_head_activation``). With ReLU, most of their
+# units never fire on held-out pairs after an hour of training (77-90 % in the cpu preset), so
+# each head regresses pose through a few dozen units; ELU passes a gradient below zero too (README).
+HEAD_ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU}
 
 
 class PoseNet(nn.Module):
@@ -44,6 +48,7 @@ class PoseNet(nn.Module):
             that cannot yet tell a left turn from a right one then predicts no turn, instead of one
             sign for every turn (a local minimum of the photometric loss: see the README). Costs a
             second pass of the encoder on the flipped pair.
+        head_activation: "relu" (the paper) or "elu", in the fully connected layers (see :data:`HEAD_ACTIVATIONS`).
 
     Shapes:
         forward(frame_k ``(B, 3, H, W)``, frame_k1 ``(B, 3, H, W)``) -> ``(B, 6)`` as
@@ -53,7 +58,8 @@ class PoseNet(nn.Module):
     # Defaults are the config's (DEFAULT_CONFIG["model"]): a network built directly is the documented one.
     def __init__(self, size=DEFAULT_SIZE, width: float = _MODEL["width"], translation_scale: float = _MODEL["translation_scale"],
                  rotation_scale: float = _MODEL["rotation_scale"], norm: str = _MODEL["norm"], padding: str = _MODEL["padding"],
-                 mirror_equivariant: bool = _MODEL["pose_mirror_equivariant"]):
+                 mirror_equivariant: bool = _MODEL["pose_mirror_equivariant"],
+                 head_activation: str = _MODEL["pose_head_activation"]):
         super().__init__()
         self.size = (int(size[0]), int(size[1]))
         self.mirror_equivariant = bool(mirror_equivariant)
@@ -72,12 +78,15 @@ class PoseNet(nn.Module):
             h, w = math.ceil(h / 2), math.ceil(w / 2)
         fc_in = in_ch * h * w
         fc = scaled_channels(FC_WIDTH, width)
-        self.translation_head = self._head(fc_in, fc)
-        self.rotation_head = self._head(fc_in, fc)
+        if head_activation not in HEAD_ACTIVATIONS:
+            raise ValueError(f"head_activation must be one of {sorted(HEAD_ACTIVATIONS)}, got {head_activation!r}")
+        act = HEAD_ACTIVATIONS[head_activation]
+        self.translation_head = self._head(fc_in, fc, act)
+        self.rotation_head = self._head(fc_in, fc, act)
 
     @staticmethod
-    def _head(fc_in: int, fc: int) -> nn.Sequential:
-        head = nn.Sequential(nn.Linear(fc_in, fc), nn.ReLU(inplace=True), nn.Linear(fc, fc), nn.ReLU(inplace=True), nn.Linear(fc, 3))
+    def _head(fc_in: int, fc: int, act: type[nn.Module]) -> nn.Sequential:
+        head = nn.Sequential(nn.Linear(fc_in, fc), act(inplace=True), nn.Linear(fc, fc), act(inplace=True), nn.Linear(fc, 3))
         # Start from (almost) no motion, a good prior at 10 Hz.
         nn.init.normal_(head[-1].weight, std=1e-3)
         nn.init.zeros_(head[-1].bias)
