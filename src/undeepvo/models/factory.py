@@ -16,6 +16,6 @@ def build_models(config: dict) -> tuple[DepthNet, PoseNet]:
     pose_net = PoseNet(
         size, width=pose_width, translation_scale=m["translation_scale"], rotation_scale=m["rotation_scale"],
         norm=norm, padding=padding, mirror_equivariant=m["pose_mirror_equivariant"],
-        head_activation=m.get("pose_head_activation", "relu"),
+        head_activation=m["pose_head_activation"],
     )
     return depth_net, pose_net
