@@ -15,7 +15,6 @@ import pytest
 import torch
 
 from undeepvo.bench import (
-    AOTI_VARIANT,
     FAST_VARIANT,
     INT8_VARIANT,
     ONNX_VARIANT,
@@ -28,6 +27,7 @@ from undeepvo.bench import (
     run_bench,
     seconds_per_call,
 )
+from undeepvo.bench.inference import AOTI_INT8_VARIANT, AOTI_PRECISIONS
 from undeepvo.cli import main
 from undeepvo.errors import ConfigError
 from undeepvo.models import DepthNet, PoseNet
@@ -44,8 +44,8 @@ def assert_model_report(report: dict, batch: int):
     names = {(v["variant"], v["batch"]) for v in report["variants"]}
     # bf16 is skipped, with its reason, on CPUs without bf16 kernels (AVX2), where it takes minutes a
     # call; the compiled variant under --quick, where compiling would take most of the time.
-    skipped = set(report["skipped"]) - {AOTI_VARIANT}
-    assert report["skipped"][AOTI_VARIANT].startswith("--quick")
+    skipped = set(report["skipped"]) - set(AOTI_PRECISIONS)
+    assert all(report["skipped"][variant].startswith("--quick") for variant in AOTI_PRECISIONS)
     assert skipped <= {name for name, (precision, _) in TORCH_VARIANTS.items() if precision == "bf16"}
     assert all("no bf16 kernels" in report["skipped"][name] for name in skipped)
     expected = {(name, b) for name in [*TORCH_VARIANTS, ONNX_VARIANT, INT8_VARIANT] if name not in skipped for b in (1, batch)}
@@ -82,7 +82,7 @@ def test_quick_bench_cli_writes_the_documented_json(tmp_path, capsys):
     assert_model_report(result, batch=2)
     assert result["model"]["preset"] == "cpu" and result["model"]["width"] == 0.25 and result["model"]["size"] == [64, 32]
     assert positive_finite(result["matmul_peak_gflops"]) and positive_finite(result["matmul_peak_gflops_bf16"])
-    assert positive_finite(result["matmul_peak_gops_int8"])
+    assert positive_finite(result["matmul_peak_gops_int8"]) and positive_finite(result["matmul_peak_gops_int8_onednn"])
     train = result["training"]["cpu"]  # --quick: the cpu preset, eager only (no minutes of compiling)
     assert positive_finite(train["eager_samples_per_s"]) and train["fast_samples_per_s"] is None
     assert train["size"] == [64, 32] and train["batch_size"] == 4
@@ -111,18 +111,21 @@ def test_bench_of_a_checkpoint_uses_its_model(tiny_checkpoint):
     assert positive_finite(result["peak_rss_mb"])
 
 
-def test_compiled_variant_times_what_export_aoti_writes(tmp_path):
-    # The bench's compiled variant (skipped under --quick): both batch sizes timed, the packages
+@pytest.mark.parametrize("variant", list(AOTI_PRECISIONS))
+def test_compiled_variant_times_what_export_aoti_writes(tmp_path, variant):
+    # The bench's compiled variants (skipped under --quick): both batch sizes timed, the packages
     # kept for the memory probe, which loads them in a fresh process.
     from undeepvo.bench.inference import bench_aoti_variant
     from undeepvo.bench.memory import peak_rss_mb
 
     torch.manual_seed(0)
     depth_net, pose_net = DepthNet((64, 32), width=0.125).eval(), PoseNet((64, 32), width=0.125).eval()
-    result = bench_aoti_variant(depth_net, pose_net, [1, 2], Timing.quick(), tmp_path)
+    result = bench_aoti_variant(depth_net, pose_net, [1, 2], Timing.quick(), tmp_path, variant=variant)
     assert [v["batch"] for v in result["variants"]] == [1, 2]
+    if variant == AOTI_INT8_VARIANT:
+        assert result["compiled"]["precision"] == "int8" and result["compiled"]["calibration"]["kind"] == "synthetic"
     for v in result["variants"]:
-        assert v["variant"] == AOTI_VARIANT and v["backend"] == "aoti" and v["precision"] == result["compiled"]["precision"]
+        assert v["variant"] == variant and v["backend"] == "aoti" and v["precision"] == result["compiled"]["precision"]
         assert all(positive_finite(v[k]) for k in ("pose_hz", "depth_hz", "full_hz"))
     spec = {"backend": "aoti", "threads": 1, **result["paths"], "size": [64, 32], "iterations": 2}
     assert positive_finite(peak_rss_mb(spec))

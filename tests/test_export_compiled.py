@@ -119,6 +119,34 @@ def test_a_batch_runs_frame_by_frame_in_order(world):
     assert np.abs(pose - p_ref).max() < 0.3 * np.abs(same - p_ref).max()
 
 
+def test_packages_load_without_the_compiler_and_compute_what_torch_loader_does(world):
+    # load_package goes through torch's C++ loader: an inference process must not import
+    # TorchInductor's Python side (71 MiB resident for the paper preset), and must get the same numbers.
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, numpy as np\n"
+        "from undeepvo.inference.compiled import AotiModels\n"
+        f"m = AotiModels.from_dir({str(world['export'])!r})\n"
+        "x = np.random.default_rng(0).random((1, 3, 32, 64), dtype=np.float32)\n"
+        "np.save(sys.argv[1], np.concatenate([m.depth(x).ravel(), m.pose(x, x[:, ::-1].copy()).ravel()]))\n"
+        "print('torch._inductor' in sys.modules)\n"
+    )
+    out = world["root"] / "direct.npy"
+    done = subprocess.run([sys.executable, "-c", code, str(out)], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip().splitlines()[-1] == "False"
+    import torch._inductor
+
+    depth = torch._inductor.aoti_load_package(str(world["export"] / "depth.pt2"))
+    pose = torch._inductor.aoti_load_package(str(world["export"] / "pose.pt2"))
+    x = torch.from_numpy(np.random.default_rng(0).random((1, 3, 32, 64), dtype=np.float32))
+    with torch.inference_mode():
+        expected = torch.cat([depth(x).ravel(), pose(x, x.flip(1).contiguous()).ravel()]).numpy()
+    np.testing.assert_array_equal(np.load(out), expected)
+
+
 def test_a_wrong_image_size_is_refused_before_the_library_runs(world):
     # The package itself would run a wrong size without a word; the check names both shapes.
     from undeepvo.inference.compiled import AotiModels

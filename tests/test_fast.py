@@ -128,7 +128,10 @@ def test_infer_cli_takes_an_export_folder(world, fast_export, tmp_path, capsys):
 def test_export_fast_flags_need_fast_and_onnx(world, tmp_path, capsys):
     argv = ["export", "--checkpoint", str(world["checkpoint"]), "--out", str(tmp_path / "x")]
     assert main([*argv, "--calibration", str(world["data"] / "sequences" / "00")]) == 2
-    assert "apply to the fast path: add --fast" in capsys.readouterr().err
+    assert "apply to the int8 paths: add --fast (ONNX Runtime) or --format aoti --precision int8" in capsys.readouterr().err
+    # A compiled export calibrates only at int8.
+    assert main([*argv, "--format", "aoti", "--precision", "bf16", "--calibration-frames", "4"]) == 2
+    assert "--calibration-frames apply to the int8 paths" in capsys.readouterr().err
     assert main([*argv, "--fast", "--format", "torchscript"]) == 2
     assert "--fast needs --format onnx" in capsys.readouterr().err
 

@@ -22,6 +22,14 @@ Arithmetic: ``precision="auto"`` is bf16 where the CPU computes it natively (AMX
 activations with the depth heads' conversion to metres in fp32 (``DepthNet.to_depth`` casts),
 as under the autocast that ``undeepvo infer --precision bf16`` uses.
 
+``precision="int8"``: every convolution of both networks but one runs on int8 data (oneDNN, VNNI
+or AMX where the CPU has them), calibrated on frames (:func:`undeepvo.models.quantized.quantize_static`;
+default: a short synthetic drive, as the ONNX fast path). The pose network's fully connected
+layers stay fp32: quantised, they moved the rotation outputs by 19 % RMS on a trained checkpoint,
+against 0.7-1.1 % with only the convolutions int8 (the mirror average of a small yaw is a small
+difference of two larger branch outputs, and each branch brings its own rounding). Its first
+convolution runs in bf16 (fp32 without native bf16): see :func:`quantized_networks`.
+
 The packages run with :class:`~undeepvo.inference.compiled.AotiModels`, only with the torch that
 built them and on a CPU with at least the instruction set they were built for (checked on load).
 """
@@ -33,14 +41,21 @@ import time
 import warnings
 from pathlib import Path
 
+import numpy as np
 import torch
 import torch.nn as nn
 
 from undeepvo.errors import ConfigError, UndeepvoError
 from undeepvo.inference.compiled import MAX_BATCH, cpu_capability, inductor
 
-COMPILED_PRECISIONS = ("auto", "fp32", "bf16")
-DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
+COMPILED_PRECISIONS = ("auto", "fp32", "bf16", "int8")
+DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "int8": torch.float32}  # int8: float32 between the int8 layers
+QUANTIZATION = {
+    "method": "static", "format": "QDQ, lowered by TorchInductor to oneDNN int8 convolutions", "calibration": "minmax",
+    "weights": "int8, per output channel, symmetric", "activations": "uint8, per tensor (each convolution's input)",
+    "layers": "every convolution of both networks but the pose network's first (bf16 where native, else fp32)",
+    "float32": "fully connected layers, activations, upsampling, depth heads' output",
+}
 
 
 class _CastDepth(nn.Module):
@@ -76,12 +91,35 @@ def resolve_compiled_precision(precision: str) -> str:
     return precision
 
 
-def export_compiled(depth_net: nn.Module, pose_net: nn.Module, out_dir, precision: str = "auto", log=lambda message: None) -> dict:
+def quantized_networks(depth_net: nn.Module, pose_net: nn.Module, frames_k: np.ndarray, frames_k1: np.ndarray):
+    """The int8 QDQ copies of both networks, calibrated on the pairs ``(N, 3, H, W)`` float32 in [0, 1]
+    (depth on every frame of both arrays, pose on the pairs), in batches of 4."""
+    from undeepvo.models.quantized import first_convolution, quantize_static
+    from undeepvo.utils.precision import native_bf16
+
+    a, b = torch.from_numpy(np.ascontiguousarray(frames_k)), torch.from_numpy(np.ascontiguousarray(frames_k1))
+    chunks = [slice(i, i + 4) for i in range(0, len(a), 4)]
+    depth = quantize_static(depth_net, [(a[s],) for s in chunks] + [(b[s],) for s in chunks])
+    # The pose network's first convolution reads the frame pair itself. Resized frames carry
+    # detail finer than 1/255, and the pose lives in the small differences between the two
+    # frames: with that input on uint8, rotations moved by 1.06 % RMS (trained cpu-preset
+    # checkpoint, held-out 09); in bf16, 0.44 %, as with it in fp32 (bf16 has 8 significant bits
+    # at every magnitude, uint8 8 bits over the whole range).
+    pose = quantize_static(pose_net, [(a[s], b[s]) for s in chunks], keep_float=(first_convolution(pose_net),),
+                           float_dtype=torch.bfloat16 if native_bf16("cpu") else torch.float32)
+    return depth, pose
+
+
+def export_compiled(depth_net: nn.Module, pose_net: nn.Module, out_dir, precision: str = "auto", log=lambda message: None,
+                    calibration: tuple | None = None) -> dict:
     """Compile both networks into ``out_dir/depth.pt2`` and ``out_dir/pose.pt2``.
 
     The networks are deep-copied (the caller's stay fp32 and untouched). Needs a C++ compiler, as
-    ``torch.compile`` does on the CPU. Returns the manifest's ``"compiled"`` section:
-    ``{"runtime", "precision", "torch", "cpu_capability", "max_batch", "freezing", "compile_seconds"}``.
+    ``torch.compile`` does on the CPU. ``calibration``: for ``precision="int8"``, ``(frames_k,
+    frames_k1, description)`` as :func:`undeepvo.export_quantize.calibration_pairs` returns them
+    (None: a short synthetic drive). Returns the manifest's ``"compiled"`` section: ``{"runtime",
+    "precision", "torch", "cpu_capability", "max_batch", "freezing", "compile_seconds"}``, with
+    int8 also ``"quantization"`` and ``"calibration"``.
     """
     aoti = inductor()
     if not hasattr(aoti, "aoti_compile_and_package"):
@@ -95,9 +133,20 @@ def export_compiled(depth_net: nn.Module, pose_net: nn.Module, out_dir, precisio
     # Two distinct example tensors: given the same tensor twice, torch.export records one input
     # used twice, and the package then computes the pose of (frame_k, frame_k) whatever it is given.
     frame_k, frame_k1 = (torch.rand(MAX_BATCH, 3, H, W, generator=generator) for _ in range(2))
+    extra = {}
+    if precision == "int8":
+        if calibration is None:
+            from undeepvo.export_quantize import synthetic_calibration_pairs
+
+            calibration = synthetic_calibration_pairs((W, H))
+        log(f"calibrating the int8 ranges on {calibration[2]['pairs']} pairs of {calibration[2]['source']}")
+        depth_copy, pose_copy = quantized_networks(depth_net, pose_net, calibration[0], calibration[1])
+        extra = {"quantization": dict(QUANTIZATION), "calibration": calibration[2]}
+    else:
+        depth_copy, pose_copy = (copy.deepcopy(net).eval().to(dtype) for net in (depth_net, pose_net))
     jobs = (
-        ("depth", _CastDepth(copy.deepcopy(depth_net).eval().to(dtype), dtype), (frame_k,)),
-        ("pose", _CastPose(copy.deepcopy(pose_net).eval().to(dtype), dtype), (frame_k, frame_k1)),
+        ("depth", _CastDepth(depth_copy, dtype), (frame_k,)),
+        ("pose", _CastPose(pose_copy, dtype), (frame_k, frame_k1)),
     )
     seconds = {}
     for name, module, args in jobs:
@@ -115,13 +164,16 @@ def export_compiled(depth_net: nn.Module, pose_net: nn.Module, out_dir, precisio
         seconds[name] = round(time.perf_counter() - start, 1)
     return {
         "runtime": "aotinductor", "precision": precision, "torch": torch.__version__, "cpu_capability": cpu_capability(),
-        "max_batch": MAX_BATCH, "freezing": True, "compile_seconds": seconds,
+        "max_batch": MAX_BATCH, "freezing": True, "compile_seconds": seconds, **extra,
     }
 
 
 def export_compiled_checkpoint(checkpoint, out_dir, precision: str = "auto", verify: bool = True, accuracy_sequence=None,
-                               log=lambda message: None) -> dict:
+                               log=lambda message: None, calibration=None, calibration_frames: int | None = None) -> dict:
     """``undeepvo export --format aoti``: compile the networks of ``checkpoint`` into ``out_dir``.
+
+    ``calibration`` (a sequence folder, image folder or video) and ``calibration_frames`` choose
+    the frames that calibrate ``precision="int8"`` (default: 16 pairs of a short synthetic drive).
 
     With ``verify``, the manifest's ``"compiled"`` section gets ``"check"``: the agreement with the
     fp32 PyTorch networks on a short synthetic drive (:func:`undeepvo.inference.fast.agreement`);
@@ -136,7 +188,13 @@ def export_compiled_checkpoint(checkpoint, out_dir, precision: str = "auto", ver
 
     engine = InferenceEngine.from_checkpoint(checkpoint)
     source = {"checkpoint": str(checkpoint), "step": engine.checkpoint_step, "width": engine.config["model"]["width"]}
-    compiled = export_compiled(engine.depth_net, engine.pose_net, out_dir, precision, log)
+    pairs = None
+    if resolve_compiled_precision(precision) == "int8":
+        from undeepvo.export_quantize import DEFAULT_CALIBRATION_PAIRS, calibration_pairs
+
+        count = calibration_frames or DEFAULT_CALIBRATION_PAIRS
+        pairs = synthetic_calibration_pairs(engine.size, count) if calibration is None else calibration_pairs(calibration, engine.size, count)
+    compiled = export_compiled(engine.depth_net, engine.pose_net, out_dir, precision, log, calibration=pairs)
     manifest = build_manifest("aoti", engine.depth_net, engine.pose_net, engine.train_camera, source=source)
     manifest["input"]["batch"] = f"{compiled['max_batch']} a call, fixed (the runtime splits larger batches); width and height fixed"
     # The library reads its inputs as contiguous NCHW and checks neither shape nor strides.

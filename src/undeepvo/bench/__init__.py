@@ -14,7 +14,8 @@ What is measured, for the networks at one input size (default 416x128, the paper
 * **Cost**: FLOPs of each network (convolutions and matrix products, counted once with
   ``torch.utils.flop_counter.FlopCounterMode``), the achieved GFLOP/s (FLOPs x rate) and that as a
   fraction of this machine's matrix-multiply peak measured in the same run, same thread count
-  (fp32, bf16, and int8 under ONNX Runtime for the int8 variants).
+  (fp32, bf16, int8 under ONNX Runtime for the ONNX int8 variants and int8 under oneDNN for the
+  compiled int8 one).
 * **Memory**: peak RSS of an inference-only process (a fresh subprocess that loads the model and
   runs batch-1 pose + depth), so the benchmark's own state does not inflate it. For ONNX Runtime
   the process imports only onnxruntime and NumPy, as a deployment would. The peak is read from
@@ -44,7 +45,7 @@ from undeepvo.bench.inference import (
 )
 from undeepvo.bench.memory import peak_rss_mb
 from undeepvo.bench.report import TARGETS, format_bench_table, targets_met
-from undeepvo.bench.timing import Timing, matmul_peak_gflops, seconds_per_call
+from undeepvo.bench.timing import Timing, matmul_peak_gflops, onednn_int8_peak_gops, seconds_per_call
 from undeepvo.bench.training import bench_training, random_training_batch
 from undeepvo.config import DEFAULT_SIZE, PRESETS, parse_size, resolve_config
 from undeepvo.errors import ConfigError
@@ -165,12 +166,17 @@ def run_bench(preset: str = "paper", checkpoint=None, size=None, threads: int | 
     if int8_peak is not None:
         peaks["int8"] = int8_peak
         log(f"int8 matmul peak (ONNX Runtime, 1024x1024): {int8_peak:.0f} GOP/s")
+    onednn_peak = onednn_int8_peak_gops(1024, peak_timing)
+    if onednn_peak is not None:
+        peaks["int8_onednn"] = onednn_peak
+        log(f"int8 matmul peak (oneDNN, the compiled int8 kernels; 1024x1024): {onednn_peak:.0f} GOP/s")
     common = dict(batch=batch, timing=timing, threads=threads, matmul_peaks=peaks, onnx=onnx, log=log)
     log(f"model: {source} width {config['model']['width']} at {size[0]}x{size[1]}")
     result = _model_report(depth_net, pose_net, config, source, checkpoint, common)
     result["matmul_peak_gflops"] = peaks["fp32"]
     result["matmul_peak_gflops_bf16"] = peaks["bf16"]
     result["matmul_peak_gops_int8"] = peaks.get("int8")
+    result["matmul_peak_gops_int8_onednn"] = peaks.get("int8_onednn")
     if compare:
         from undeepvo.models.factory import build_models
 

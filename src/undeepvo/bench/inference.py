@@ -6,6 +6,8 @@ Variants (each at batch 1 and batched unless said otherwise):
 * ``aoti``: both networks compiled ahead of time by TorchInductor with frozen weights, as
   ``undeepvo export --format aoti`` writes them (bf16 where the CPU computes it natively, else
   fp32; :mod:`undeepvo.export_compiled`). Compiling takes a minute or more, so ``--quick`` skips it;
+* ``aoti-int8``: the same with ``--precision int8`` (every convolution on int8 data in oneDNN,
+  calibrated on a synthetic drive; :mod:`undeepvo.models.quantized`); skipped by ``--quick`` too;
 * ``onnxruntime``: the fp32 export, one session per network with its own 2-thread pool (ORT's default setup);
 * ``onnx-int8``: the fast path's int8 networks (:mod:`undeepvo.export_quantize`, calibrated on a
   synthetic drive) used one call at a time: the pose network's two mirror passes on the two
@@ -45,6 +47,8 @@ ONNX_VARIANT = "onnxruntime"
 INT8_VARIANT = "onnx-int8"
 FAST_VARIANT = "fast"
 AOTI_VARIANT = "aoti"
+AOTI_INT8_VARIANT = "aoti-int8"
+AOTI_PRECISIONS = {AOTI_VARIANT: "auto", AOTI_INT8_VARIANT: "int8"}  # variant -> --precision
 STREAM_FRAMES_PER_WORKER = 4  # frames per timed stream call: the pipeline's fill and drain stay small
 
 
@@ -201,15 +205,18 @@ def bench_variants(depth_net, pose_net, batches, timing: Timing, threads: int, e
             log(rates_line(variants[-1]))
     if export_dir is None:
         return variants, skipped, None
-    aoti = None
-    if timing.max_iterations <= 1:
-        skipped[AOTI_VARIANT] = "--quick: compiling the networks takes minutes"
-    else:
+    compiled_paths = {}
+    for variant in AOTI_PRECISIONS:
+        if timing.max_iterations <= 1:
+            skipped[variant] = "--quick: compiling the networks takes minutes"
+            continue
         try:
-            aoti = bench_aoti_variant(depth_net, pose_net, batches, timing, export_dir, log)
-            variants.extend(aoti["variants"])
+            aoti = bench_aoti_variant(depth_net, pose_net, batches, timing, export_dir, log, variant)
         except UndeepvoError as exc:
-            skipped[AOTI_VARIANT] = str(exc)
+            skipped[variant] = str(exc)
+            continue
+        variants.extend(aoti["variants"])
+        compiled_paths[variant] = aoti["paths"]
     try:
         from undeepvo.export import OnnxModels, export_onnx
 
@@ -218,8 +225,7 @@ def bench_variants(depth_net, pose_net, batches, timing: Timing, threads: int, e
     except (ImportError, UndeepvoError) as exc:
         skipped[ONNX_VARIANT] = f"{type(exc).__name__}: {exc}"
         return variants, skipped, None
-    if aoti is not None:
-        onnx_paths["aoti"] = aoti["paths"]
+    onnx_paths.update(compiled_paths)
     for b in batches:
         rates = bench_onnx_variant(models, b, timing)
         variants.append({"variant": ONNX_VARIANT, "backend": "onnxruntime", "precision": "fp32", "channels_last": False, **rates})
@@ -242,24 +248,26 @@ def bench_variants(depth_net, pose_net, batches, timing: Timing, threads: int, e
     return variants, skipped, onnx_paths
 
 
-def bench_aoti_variant(depth_net, pose_net, batches, timing: Timing, export_dir, log=lambda message: None) -> dict:
-    """Compile both networks as ``undeepvo export --format aoti`` does (into ``export_dir/aoti``) and
-    time them at each batch size. Returns ``{"variants": [rate dicts], "paths": {"pose", "depth"},
-    "compiled": the manifest section}``; raises :class:`UndeepvoError` when compiling fails."""
+def bench_aoti_variant(depth_net, pose_net, batches, timing: Timing, export_dir, log=lambda message: None,
+                       variant: str = AOTI_VARIANT) -> dict:
+    """Compile both networks as ``undeepvo export --format aoti`` does, at the precision of
+    ``variant`` (:data:`AOTI_PRECISIONS`; into ``export_dir/<variant>``), and time them at each batch
+    size. Returns ``{"variants": [rate dicts], "paths": {"pose", "depth"}, "compiled": the manifest
+    section}``; raises :class:`UndeepvoError` when compiling fails."""
     from pathlib import Path
 
     from undeepvo.export_compiled import export_compiled
     from undeepvo.inference.compiled import AotiModels
 
-    folder = Path(export_dir) / "aoti"
-    compiled = export_compiled(depth_net, pose_net, folder, "auto", log=lambda message: log(f"aoti: {message}"))
-    log(f"aoti: compiled in {sum(compiled['compile_seconds'].values()):.0f} s ({compiled['precision']})")
+    folder = Path(export_dir) / variant
+    compiled = export_compiled(depth_net, pose_net, folder, AOTI_PRECISIONS[variant], log=lambda message: log(f"{variant}: {message}"))
+    log(f"{variant}: compiled in {sum(compiled['compile_seconds'].values()):.0f} s ({compiled['precision']})")
     paths = {"pose": str(folder / "pose.pt2"), "depth": str(folder / "depth.pt2")}
     models = AotiModels(paths["pose"], paths["depth"], depth_net.size, {"compiled": compiled})
     variants = []
     for b in batches:
         rates = bench_onnx_variant(models, b, timing)
-        variants.append({"variant": AOTI_VARIANT, "backend": "aoti", "precision": compiled["precision"], "channels_last": False,
+        variants.append({"variant": variant, "backend": "aoti", "precision": compiled["precision"], "channels_last": False,
                          "compile_seconds": compiled["compile_seconds"], **rates})
         log(rates_line(variants[-1]))
     return {"variants": variants, "paths": paths, "compiled": compiled}
@@ -339,7 +347,9 @@ def bench_model(depth_net, pose_net, *, config: dict, checkpoint=None, batch: in
     log("peak RSS of an inference-only process: " + ", ".join(f"{k} {fmt_number(v, 0)} MiB" for k, v in rss.items()))
     best = max((v for v in variants if v["batch"] == 1), key=lambda v: v["full_hz"])
     flops = count_flops(depth_net, pose_net)
-    peak_name = best["precision"] if best["precision"] in matmul_peaks else "fp32"
+    # The compiled int8 kernels are oneDNN's, the ONNX int8 ones ONNX Runtime's: each has its own peak.
+    peak_name = "int8_onednn" if best["backend"] == "aoti" and best["precision"] == "int8" else best["precision"]
+    peak_name = peak_name if peak_name in matmul_peaks else "fp32"
     achieved = {net: flops[net] * best[f"{net}_hz"] / 1e9 for net in ("pose", "depth", "full")}
     return {
         "pose_hz": best["pose_hz"], "depth_hz": best["depth_hz"], "full_hz": best["full_hz"],
@@ -350,7 +360,7 @@ def bench_model(depth_net, pose_net, *, config: dict, checkpoint=None, batch: in
         "gflop_per_frame": {net: value / 1e9 for net, value in flops.items()},
         "gflops": achieved,
         "peak_fraction": {net: value / matmul_peaks[peak_name] for net, value in achieved.items()},
-        "peak_fraction_of": "matmul_peak_gflops" + ("" if peak_name == "fp32" else f"_{peak_name}"),
+        "peak_fraction_of": {"fp32": "matmul_peak_gflops", "bf16": "matmul_peak_gflops_bf16"}.get(peak_name, f"matmul_peak_gops_{peak_name}"),
         "peak_rss_mb_by_variant": rss,
         "onnx_handoff": handoff,
         "params": {"pose": _count(pose_net), "depth": _count(depth_net)},

@@ -37,7 +37,7 @@ def best_settings_rss(variants, onnx_paths, *, config: dict, checkpoint, size, t
     """Peak RSS (MiB) of inference-only processes for the fastest eager PyTorch variant at batch 1
     and, when exported, for the compiled (AOTInductor) packages, ONNX Runtime (fp32) and the int8
     fast path (called one at a time, and as a stream): ``{variant name: MiB}``."""
-    from undeepvo.bench.inference import AOTI_VARIANT, FAST_VARIANT, INT8_VARIANT, ONNX_VARIANT
+    from undeepvo.bench.inference import AOTI_PRECISIONS, FAST_VARIANT, INT8_VARIANT, ONNX_VARIANT
 
     best_torch = max((v for v in variants if v["batch"] == 1 and v["backend"] == "torch"), key=lambda v: v["full_hz"])
     torch_spec = {
@@ -49,9 +49,10 @@ def best_settings_rss(variants, onnx_paths, *, config: dict, checkpoint, size, t
     if onnx_paths is not None:
         specs[ONNX_VARIANT] = {"backend": "onnxruntime", "threads": threads, "pose": str(onnx_paths["pose"]),
                                "depth": str(onnx_paths["depth"]), "size": list(size), "iterations": iterations}
-    aoti = (onnx_paths or {}).get("aoti")
-    if aoti is not None:
-        specs[AOTI_VARIANT] = {"backend": "aoti", "threads": threads, **aoti, "size": list(size), "iterations": iterations}
+    for variant in AOTI_PRECISIONS:
+        aoti = (onnx_paths or {}).get(variant)
+        if aoti is not None:
+            specs[variant] = {"backend": "aoti", "threads": threads, **aoti, "size": list(size), "iterations": iterations}
     fast = (onnx_paths or {}).get("fast")
     if fast is not None:
         for variant, mode in ((INT8_VARIANT, "calls"), (FAST_VARIANT, "stream")):

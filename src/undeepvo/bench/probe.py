@@ -104,18 +104,20 @@ def run_fast(spec: dict) -> None:
 
 
 def run_aoti(spec: dict) -> None:
+    import numpy as np
     import torch
-    import torch._inductor
+
+    from undeepvo.inference.compiled import AotiModels
 
     torch.set_num_threads(spec["threads"])
-    pose = torch._inductor.aoti_load_package(spec["pose"])
-    depth = torch._inductor.aoti_load_package(spec["depth"])
+    models = AotiModels(spec["pose"], spec["depth"], spec["size"])  # as infer and Odometry load them
     W, H = spec["size"]
-    frame_k, frame_k1 = torch.rand(1, 3, H, W), torch.rand(1, 3, H, W)
-    with torch.inference_mode():
-        for _ in range(spec["iterations"]):
-            pose(frame_k, frame_k1)
-            depth(frame_k1)
+    rng = np.random.default_rng(0)
+    frame_k = rng.random((1, 3, H, W), dtype=np.float32)
+    frame_k1 = rng.random((1, 3, H, W), dtype=np.float32)
+    for _ in range(spec["iterations"]):
+        models.pose(frame_k, frame_k1)
+        models.depth(frame_k1)
 
 
 BACKENDS = {"none": lambda spec: None, "torch": run_torch, "onnxruntime": run_onnxruntime, "fast": run_fast, "aoti": run_aoti}

@@ -104,7 +104,8 @@ def format_bench_table(result: dict) -> str:
         f"torch {m['torch']}, onnxruntime {m['onnxruntime']}, {m['threads']} threads, "
         f"load average {m.get('load_average_before')} -> {m.get('load_average_after')}",
         f"matmul peak: fp32 {result['matmul_peak_gflops']:.0f} GFLOP/s, bf16 {result['matmul_peak_gflops_bf16']:.0f} GFLOP/s"
-        + (f"; int8 (ONNX Runtime, 1024x1024) {result['matmul_peak_gops_int8']:.0f} GOP/s" if result.get("matmul_peak_gops_int8") else ""),
+        + (f"; int8 (ONNX Runtime, 1024x1024) {result['matmul_peak_gops_int8']:.0f} GOP/s" if result.get("matmul_peak_gops_int8") else "")
+        + (f"; int8 (oneDNN) {result['matmul_peak_gops_int8_onednn']:.0f} GOP/s" if result.get("matmul_peak_gops_int8_onednn") else ""),
         "",
     ]
     lines += _model_table(result, result["model"])

@@ -58,3 +58,24 @@ def matmul_peak_gflops(n: int = 2048, dtype=torch.float32, timing: Timing | None
     b = torch.rand(n, n, generator=generator).to(dtype)
     seconds = seconds_per_call(lambda: torch.mm(a, b), timing or Timing(warmup=2, repeats=5, min_repeat_s=0.3))
     return 2.0 * n**3 / seconds / 1e9
+
+
+def onednn_int8_peak_gops(n: int = 1024, timing: Timing | None = None) -> float | None:
+    """Achieved GOP/s of oneDNN's uint8 x int8 product, ``(n, n) @ (n, n)`` as a 1x1 convolution
+    of ``n`` pixels from ``n`` to ``n`` channels, through the operator that the compiled int8
+    packages call (``onednn::qconv_pointwise``): the practical peak of their kernels. None where
+    this torch lacks the operator."""
+    try:
+        prepack, conv = torch.ops.onednn.qconv_prepack, torch.ops.onednn.qconv_pointwise
+    except (AttributeError, RuntimeError):
+        return None
+    generator = torch.Generator().manual_seed(0)
+    side = int(round(n**0.5))
+    x = torch.randint(0, 256, (1, n, side, n // side), generator=generator, dtype=torch.uint8).contiguous(memory_format=torch.channels_last)
+    w = torch.randint(-64, 64, (n, n, 1, 1), generator=generator, dtype=torch.int8)
+    w_scale, w_zero = torch.full((n,), 0.01), torch.zeros(n, dtype=torch.int64)
+    geometry = ([1, 1], [0, 0], [1, 1], 1)
+    packed = prepack(w, w_scale, 0.02, 0, *geometry, list(x.shape))
+    call = lambda: conv(x, 0.02, 0, packed, w_scale, w_zero, None, *geometry, 1.0, 0, torch.float32, "none", [], "")  # noqa: E731
+    seconds = seconds_per_call(call, timing or Timing(warmup=2, repeats=5, min_repeat_s=0.3))
+    return 2.0 * n * x.shape[2] * x.shape[3] * n / seconds / 1e9

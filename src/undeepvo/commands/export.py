@@ -9,7 +9,8 @@ it scores the fast path against fp32 PyTorch on a held-out sequence and stores t
 manifest. The folder then serves ``undeepvo infer --checkpoint DIR`` and ``Odometry(DIR, camera)``.
 
 ``--format aoti`` compiles both networks ahead of time with TorchInductor (:mod:`undeepvo.export_compiled`;
-bf16 on a CPU with native bf16 unless ``--precision fp32``); that folder serves ``infer`` and
+bf16 on a CPU with native bf16 unless ``--precision fp32``; ``--precision int8`` runs every convolution
+on int8 data, calibrated on ``--calibration`` frames like ``--fast``); that folder serves ``infer`` and
 ``Odometry`` the same way, on the torch version and CPU kind it was built on. ``--accuracy SEQ``
 scores it against fp32 PyTorch too.
 """
@@ -31,8 +32,9 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--checkpoint", required=True, help="undeepvo checkpoint (e.g. RUN/checkpoints/last.pt)")
     parser.add_argument("--format", choices=("onnx", "torchscript", "aoti"), default="onnx",
                         help="default: onnx; aoti: compiled for this CPU by AOTInductor (needs a C++ compiler)")
-    parser.add_argument("--precision", choices=("auto", "fp32", "bf16"),
-                        help="arithmetic of --format aoti (default auto: bf16 where the CPU computes it natively)")
+    parser.add_argument("--precision", choices=("auto", "fp32", "bf16", "int8"),
+                        help="arithmetic of --format aoti (default auto: bf16 where the CPU computes it natively; "
+                        "int8: every convolution on int8 data, calibrated like --fast)")
     parser.add_argument("--out", required=True, metavar="DIR",
                         help="output folder: new, empty, or an earlier export (replaced once the new one is complete)")
     parser.add_argument("--opset", type=int, help="ONNX opset version (default: torch's default)")
@@ -62,10 +64,12 @@ def run(args) -> int:
     from undeepvo.export import export_checkpoint
     from undeepvo.utils.paths import check_output_folder, staged_folder
 
+    int8_aoti = args.format == "aoti" and args.precision == "int8"
     fast_only = [flag for flag, given in (("--calibration", args.calibration), ("--calibration-frames", args.calibration_frames),
                                           ("--accuracy", None if args.format == "aoti" else args.accuracy)) if given is not None]
-    if fast_only and not args.fast:
-        raise ConfigError(f"{', '.join(fast_only)} apply to the fast path: add --fast")
+    if fast_only and not (args.fast or int8_aoti):
+        raise ConfigError(f"{', '.join(fast_only)} apply to the int8 paths: add --fast (ONNX Runtime) or "
+                          "--format aoti --precision int8")
     if args.precision is not None and args.format != "aoti":
         raise ConfigError("--precision applies to --format aoti (the onnx and torchscript exports are fp32)")
     check_output_folder(args.out, "--out", inputs={"--checkpoint": args.checkpoint, "--calibration": args.calibration,
@@ -84,7 +88,8 @@ def run(args) -> int:
             from undeepvo.export_compiled import export_compiled_checkpoint
 
             manifest = export_compiled_checkpoint(args.checkpoint, stage, args.precision or "auto", verify=not args.no_verify,
-                                                  accuracy_sequence=args.accuracy, log=print)
+                                                  accuracy_sequence=args.accuracy, log=print, calibration=args.calibration,
+                                                  calibration_frames=args.calibration_frames)
         else:
             manifest = export_checkpoint(args.checkpoint, stage, args.format, args.opset, verify=not args.no_verify)
     W, H = manifest["input"]["width"], manifest["input"]["height"]
@@ -101,6 +106,12 @@ def run(args) -> int:
     if compiled:
         print(f"compiled: {compiled['precision']} for {compiled['cpu_capability']} CPUs and torch {compiled['torch']}, "
               f"batch {compiled['max_batch']} a call (compiling took {sum(compiled['compile_seconds'].values()):.0f} s)")
+        if "calibration" in compiled:
+            print(f"int8 convolutions calibrated on {compiled['calibration']['pairs']} pairs of {compiled['calibration']['source']}")
+        if "check" in compiled:
+            c = compiled["check"]
+            print(f"compiled against fp32 PyTorch on {c['on']}: depth {100 * c['depth_mean_rel_diff']:.2f} % mean relative "
+                  f"difference, pose RMS {100 * c['translation_rel_rms']:.2f} % translation, {100 * c['rotation_rel_rms']:.2f} % rotation")
         if "accuracy" in compiled:
             from undeepvo.evaluation.fast_path import format_accuracy_table
 

@@ -42,6 +42,24 @@ def inductor():
     return module
 
 
+def load_package(path):
+    """The runner of the AOTInductor package at ``path``: ``runner(*tensors) -> tensor`` (the
+    packages of :mod:`undeepvo.export_compiled` have one output).
+
+    Loaded through torch's C++ loader directly, not ``torch._inductor.aoti_load_package``: that
+    one imports TorchInductor's Python side (the compiler, sympy, ...) only to unpack the call
+    signature, 71 MiB of resident memory of a 420 MiB inference process (paper preset,
+    measured), for nothing a single-output package needs. Falls back to it where the C++ loader
+    has another signature (older torch).
+    """
+    loader_type = getattr(getattr(torch._C, "_aoti", None), "AOTIModelPackageLoader", None)
+    try:
+        loader = loader_type(str(path), "model", False, 1, -1)
+    except TypeError:  # no such loader, or one with another signature
+        return inductor().aoti_load_package(str(path))
+    return lambda *tensors: loader.boxed_run(list(tensors))[0]
+
+
 def check_compatible(compiled: dict, where) -> None:
     """Refuse, naming ``where``, packages built by another torch or for a stronger instruction set.
 
@@ -79,9 +97,8 @@ class AotiModels(ExportedModels):
         compiled = self.manifest.get("compiled", {})
         self.precision = compiled.get("precision", self.precision)
         self.max_batch = int(compiled.get("max_batch", MAX_BATCH))
-        aoti = inductor()
-        self.pose_module = aoti.aoti_load_package(str(pose_path))
-        self.depth_module = aoti.aoti_load_package(str(depth_path))
+        self.pose_module = load_package(pose_path)
+        self.depth_module = load_package(depth_path)
 
     @classmethod
     def from_dir(cls, export_dir) -> "AotiModels":
