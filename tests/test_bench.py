@@ -124,6 +124,7 @@ def test_compiled_variant_times_what_export_aoti_writes(tmp_path, variant):
     assert [v["batch"] for v in result["variants"]] == [1, 2]
     if variant == AOTI_INT8_VARIANT:
         assert result["compiled"]["precision"] == "int8" and result["compiled"]["calibration"]["kind"] == "synthetic"
+        assert list(result["compiled"]["quantization"]["float_convolutions"]) == ["pose_net.encoder.0.0"]
     for v in result["variants"]:
         assert v["variant"] == variant and v["backend"] == "aoti" and v["precision"] == result["compiled"]["precision"]
         assert all(positive_finite(v[k]) for k in ("pose_hz", "depth_hz", "full_hz"))

@@ -93,7 +93,8 @@ def resolve_compiled_precision(precision: str) -> str:
 
 def quantized_networks(depth_net: nn.Module, pose_net: nn.Module, frames_k: np.ndarray, frames_k1: np.ndarray):
     """The int8 QDQ copies of both networks, calibrated on the pairs ``(N, 3, H, W)`` float32 in [0, 1]
-    (depth on every frame of both arrays, pose on the pairs), in batches of 4."""
+    (depth on every frame of both arrays, pose on the pairs), in batches of 4, and ``{layer: dtype
+    name}`` of the convolutions left float (for the manifest)."""
     from undeepvo.models.quantized import first_convolution, quantize_static
     from undeepvo.utils.precision import native_bf16
 
@@ -105,9 +106,10 @@ def quantized_networks(depth_net: nn.Module, pose_net: nn.Module, frames_k: np.n
     # frames: with that input on uint8, rotations moved by 1.06 % RMS (trained cpu-preset
     # checkpoint, held-out 09); in bf16, 0.44 %, as with it in fp32 (bf16 has 8 significant bits
     # at every magnitude, uint8 8 bits over the whole range).
-    pose = quantize_static(pose_net, [(a[s], b[s]) for s in chunks], keep_float=(first_convolution(pose_net),),
-                           float_dtype=torch.bfloat16 if native_bf16("cpu") else torch.float32)
-    return depth, pose
+    first, bf16 = first_convolution(pose_net), native_bf16("cpu")
+    pose = quantize_static(pose_net, [(a[s], b[s]) for s in chunks], keep_float=(first,),
+                           float_dtype=torch.bfloat16 if bf16 else torch.float32)
+    return depth, pose, {f"pose_net.{first}": "bf16" if bf16 else "fp32"}
 
 
 def export_compiled(depth_net: nn.Module, pose_net: nn.Module, out_dir, precision: str = "auto", log=lambda message: None,
@@ -140,8 +142,8 @@ def export_compiled(depth_net: nn.Module, pose_net: nn.Module, out_dir, precisio
 
             calibration = synthetic_calibration_pairs((W, H))
         log(f"calibrating the int8 ranges on {calibration[2]['pairs']} pairs of {calibration[2]['source']}")
-        depth_copy, pose_copy = quantized_networks(depth_net, pose_net, calibration[0], calibration[1])
-        extra = {"quantization": dict(QUANTIZATION), "calibration": calibration[2]}
+        depth_copy, pose_copy, float_layers = quantized_networks(depth_net, pose_net, calibration[0], calibration[1])
+        extra = {"quantization": {**QUANTIZATION, "float_convolutions": float_layers}, "calibration": calibration[2]}
     else:
         depth_copy, pose_copy = (copy.deepcopy(net).eval().to(dtype) for net in (depth_net, pose_net))
     jobs = (
