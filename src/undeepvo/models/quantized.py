@@ -39,9 +39,23 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-import torch.ao.quantization.fx._decomposed  # noqa: F401  (registers torch.ops.quantized_decomposed)
+try:  # registers torch.ops.quantized_decomposed (PyTorch's own QDQ operators)
+    import torch.ao.quantization.fx._decomposed  # noqa: F401
+except ImportError:  # pragma: no cover - present in every supported torch; checked where used
+    pass
 
 _QD = torch.ops.quantized_decomposed
+
+
+def check_available() -> None:
+    """Raise a clear :class:`~undeepvo.errors.UndeepvoError` where this torch lacks the QDQ operators."""
+    from undeepvo.errors import UndeepvoError
+
+    try:
+        _QD.quantize_per_tensor.default
+    except (AttributeError, RuntimeError):
+        raise UndeepvoError(f"torch {torch.__version__} has no quantized_decomposed operators: the int8 compiled "
+                            "path needs them") from None
 QUANT_MIN, QUANT_MAX = 0, 255  # uint8 activations
 WEIGHT_MAX = 127  # int8 weights, symmetric per output channel
 
@@ -197,6 +211,7 @@ def quantize_static(net: nn.Module, batches, linear: bool = False, keep_float=()
     Raises:
         ValueError: a layer never ran on the calibration data (it would have no range).
     """
+    check_available()
     layer_types = (nn.Conv2d, nn.Linear) if linear else (nn.Conv2d,)
     net = fold_batch_norms(copy.deepcopy(net).float().eval())
     ranges = calibrate(net, batches, layer_types)
