@@ -138,9 +138,9 @@ def export_compiled(depth_net: nn.Module, pose_net: nn.Module, out_dir, precisio
     extra = {}
     if precision == "int8":
         if calibration is None:
-            from undeepvo.export_quantize import synthetic_calibration_pairs
+            from undeepvo.export_quantize import load_calibration
 
-            calibration = synthetic_calibration_pairs((W, H))
+            calibration = load_calibration(None, (W, H))
         log(f"calibrating the int8 ranges on {calibration[2]['pairs']} pairs of {calibration[2]['source']}")
         depth_copy, pose_copy, float_layers = quantized_networks(depth_net, pose_net, calibration[0], calibration[1])
         extra = {"quantization": {**QUANTIZATION, "float_convolutions": float_layers}, "calibration": calibration[2]}
@@ -184,7 +184,7 @@ def export_compiled_checkpoint(checkpoint, out_dir, precision: str = "auto", ver
     """
     from undeepvo.evaluation.fast_path import accuracy_table
     from undeepvo.export import MANIFEST, build_manifest, compare_with_pytorch, write_manifest
-    from undeepvo.export_quantize import synthetic_calibration_pairs
+    from undeepvo.export_quantize import load_calibration, synthetic_calibration_pairs
     from undeepvo.inference.engine import InferenceEngine
     from undeepvo.inference.fast import FastEngine, agreement
 
@@ -192,10 +192,7 @@ def export_compiled_checkpoint(checkpoint, out_dir, precision: str = "auto", ver
     source = {"checkpoint": str(checkpoint), "step": engine.checkpoint_step, "width": engine.config["model"]["width"]}
     pairs = None
     if resolve_compiled_precision(precision) == "int8":
-        from undeepvo.export_quantize import DEFAULT_CALIBRATION_PAIRS, calibration_pairs
-
-        count = calibration_frames or DEFAULT_CALIBRATION_PAIRS
-        pairs = synthetic_calibration_pairs(engine.size, count) if calibration is None else calibration_pairs(calibration, engine.size, count)
+        pairs = load_calibration(calibration, engine.size, calibration_frames)
     compiled = export_compiled(engine.depth_net, engine.pose_net, out_dir, precision, log, calibration=pairs)
     manifest = build_manifest("aoti", engine.depth_net, engine.pose_net, engine.train_camera, source=source)
     manifest["input"]["batch"] = f"{compiled['max_batch']} a call, fixed (the runtime splits larger batches); width and height fixed"

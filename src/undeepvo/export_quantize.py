@@ -220,6 +220,16 @@ def synthetic_calibration_pairs(size, count: int = DEFAULT_CALIBRATION_PAIRS, se
     return frames_k, frames_k1, description
 
 
+def load_calibration(source, size, count: int | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
+    """The calibration pairs of both int8 paths: ``count`` pairs (None: :data:`DEFAULT_CALIBRATION_PAIRS`)
+    of ``source`` (:func:`calibration_pairs`), or of a short synthetic drive when ``source`` is None
+    (:func:`synthetic_calibration_pairs`)."""
+    count = count or DEFAULT_CALIBRATION_PAIRS
+    if source is None:
+        return synthetic_calibration_pairs(size, count)
+    return calibration_pairs(source, size, count)
+
+
 def _batches(arrays: dict, batch: int) -> list[dict]:
     n = len(next(iter(arrays.values())))
     return [{k: np.ascontiguousarray(v[i : i + batch]) for k, v in arrays.items()} for i in range(0, n, batch)]
@@ -316,11 +326,7 @@ def export_fast_path(engine, out_dir, opset: int | None = None, calibration=None
     from undeepvo.export import MANIFEST, read_manifest, write_manifest
     from undeepvo.inference.fast import FastEngine, agreement
 
-    count = calibration_frames or DEFAULT_CALIBRATION_PAIRS
-    if calibration is None:
-        frames_k, frames_k1, described = synthetic_calibration_pairs(engine.size, count)
-    else:
-        frames_k, frames_k1, described = calibration_pairs(calibration, engine.size, count)
+    frames_k, frames_k1, described = load_calibration(calibration, engine.size, calibration_frames)
     path = Path(out_dir) / MANIFEST
     manifest = read_manifest(out_dir)
     manifest["fast"] = export_fast(engine.depth_net, engine.pose_net, out_dir, frames_k, frames_k1, opset=opset, calibration=described)

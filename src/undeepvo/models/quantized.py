@@ -56,6 +56,8 @@ def check_available() -> None:
     except (AttributeError, RuntimeError):
         raise UndeepvoError(f"torch {torch.__version__} has no quantized_decomposed operators: the int8 compiled "
                             "path needs them") from None
+
+
 QUANT_MIN, QUANT_MAX = 0, 255  # uint8 activations
 WEIGHT_MAX = 127  # int8 weights, symmetric per output channel
 
