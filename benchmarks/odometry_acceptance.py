@@ -109,7 +109,7 @@ def score_odometry(out: Path, data: Path, run_dir: Path, test: list[str], log: l
     for seq in test:
         infer_dir = out / f"infer{suffix}" / seq
         run(["infer", str(data / "sequences" / seq), "--checkpoint", str(run_dir / "checkpoints" / "last.pt"),
-             "--out", str(infer_dir), *(["--refine"] if refine else []), *([] if depth is not None else ["--no-depth"])], log)
+             "--out", str(infer_dir), "--refine" if refine else "--no-refine", *([] if depth is not None else ["--no-depth"])], log)
         (est / f"{seq}.txt").write_text((infer_dir / "poses.txt").read_text())
         if depth is not None:
             run(["eval", "depth", "--gt", str(data / "sequences" / seq / "depth_2"), "--pred", str(infer_dir / "depth"),

@@ -102,7 +102,8 @@ def engine(checkpoint) -> InferenceEngine:
 def test_kitti_sequence_writes_every_output_in_cam0_convention(tmp_path, checkpoint, engine):
     seq = make_kitti_sequence(tmp_path / "kitti", count=6)
     out = tmp_path / "out"
-    summary = run_sequence(seq, checkpoint, out, batch=4, progress=False)  # 2 batches: a boundary pair
+    # refine=False: compared below with the streaming network path (Odometry's default, no refinement).
+    summary = run_sequence(seq, checkpoint, out, batch=4, progress=False, refine=False)  # 2 batches: a boundary pair
 
     poses = read_poses(out / "poses.txt")
     assert poses.shape == (6, 4, 4)
@@ -147,8 +148,8 @@ def test_streaming_equals_batch_on_an_image_folder(tmp_path, engine):
     images = panning_frames(7, seed=3)
     folder = write_folder(tmp_path / "frames", images)
     out = tmp_path / "out"
-    summary = run_sequence(folder, engine, out, INTRINSICS, batch=3, depth_size="network", progress=False)
-    assert summary["pose_frame"] == "camera" and summary["T_cam0_camera"] is None
+    summary = run_sequence(folder, engine, out, INTRINSICS, batch=3, depth_size="network", progress=False, refine=False)
+    assert summary["pose_frame"] == "camera" and summary["T_cam0_camera"] is None and not summary["pose_refinement"]
 
     stepped, depths = stream(engine, parse_intrinsics(INTRINSICS, *NATIVE), images)
     batch_poses = read_poses(out / "poses.txt")
@@ -195,6 +196,7 @@ def test_calib_for_a_plain_folder_and_no_depth(tmp_path, checkpoint):
     out = tmp_path / "out"
     summary = run_sequence(seq / "image_2", checkpoint, out, calib=seq / "calib.txt", depth=False, fps=5.0, progress=False)
     assert summary["pose_frame"] == "cam0" and summary["depth_size"] is None
+    assert summary["pose_refinement"]  # the default, as in `undeepvo infer`: refinement needs no depth output
     assert not (out / "depth").exists() and not (out / "depth_png").exists()
     times, _ = read_tum(out / "poses_tum.txt")
     np.testing.assert_allclose(times, [0.0, 0.2, 0.4])

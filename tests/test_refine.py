@@ -105,9 +105,11 @@ def test_infer_refine_writes_refined_poses(tiny_checkpoint, tiny_kitti, tmp_path
 
     seq = tiny_kitti / "sequences" / "00"
     plain, refined = tmp_path / "plain", tmp_path / "refined"
-    assert cli(["infer", str(seq), "--checkpoint", str(tiny_checkpoint), "--out", str(plain), "--no-progress", "--no-depth"]) == 0
+    assert cli(["infer", str(seq), "--checkpoint", str(tiny_checkpoint), "--out", str(plain), "--no-progress", "--no-depth",
+                "--no-refine"]) == 0
+    # Refinement is the default: no flag needed.
     assert cli(["infer", str(seq), "--checkpoint", str(tiny_checkpoint), "--out", str(refined), "--no-progress",
-                "--no-depth", "--refine"]) == 0
+                "--no-depth"]) == 0
     assert json.loads((plain / "infer.json").read_text())["pose_refinement"] is False
     assert json.loads((refined / "infer.json").read_text())["pose_refinement"] is True
     a, b = read_poses(plain / "poses.txt"), read_poses(refined / "poses.txt")

@@ -81,11 +81,11 @@ class DemoOptions:
         checkpoint = f"{run}/checkpoints/last.pt"
         for s in self.test_sequences:
             video = ("--video", f"{infer}/{s}/video.mp4") if self.video else ()
-            refine = ("--refine",) if self.refine else ()
+            refine = ("--refine",) if self.refine else ("--no-refine",)
             if self.refine:
                 stages += [
                     Stage("infer", ("infer", f"{data}/sequences/{s}", "--checkpoint", checkpoint, "--out",
-                                    f"{infer}/{s}_network", "--no-depth", *quiet)),
+                                    f"{infer}/{s}_network", "--no-depth", "--no-refine", *quiet)),
                     Stage("eval", ("eval", "odom", "--gt", f"{data}/poses/{s}.txt", "--est", f"{infer}/{s}_network/poses.txt",
                                    "--json", f"{evaluation}/odom_{s}_network.json")),
                 ]

@@ -50,9 +50,12 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--batch", type=int, default=8, help="frames per network call (default 8)")
     parser.add_argument("--device", choices=("cpu", "cuda"), help="default: cuda when available")
     parser.add_argument("--precision", choices=PRECISIONS, default="fp32", help="network arithmetic (default fp32; fp16 needs a CUDA GPU)")
-    parser.add_argument("--refine", action=argparse.BooleanOptionalAction, default=False,
-                        help="refine each pose by photometric alignment on the predicted depth (undeepvo.inference.refine): "
-                        "the pose network's estimate is the start; about 55 ms a frame on 2 CPU cores at 256x80")
+    # On by default: on both training seeds of the acceptance runs, refinement gives t_rel 4.9-6.8 % where the
+    # pose network alone gives 10-31 % (README, Results); the network alone is the camera-rate option.
+    parser.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
+                        help="refine each pose by photometric alignment on the predicted depth (undeepvo.inference.refine), "
+                        "starting from the pose network's estimate (default). About 55 ms a frame on 2 CPU cores at "
+                        "256x80; --no-refine: the pose network alone, about 4x faster and far less accurate")
     parser.add_argument("--no-depth", action="store_true", help="odometry only: write no depth maps")
     parser.add_argument("--depth-size", choices=("input", "network"), default="input",
                         help="size of the written depth maps: the input images' (default; what eval depth compares to GT) or the network's")

@@ -138,7 +138,9 @@ class Odometry:
         camera: intrinsics of the frames that will be fed, at their own size.
         device, precision: used when loading a checkpoint (device None: cuda when available).
         refine: refine each pose photometrically on the predicted depth
-            (:mod:`undeepvo.inference.refine`): more accurate, about 55 ms a frame on 2 CPU cores at 256x80.
+            (:mod:`undeepvo.inference.refine`): far more accurate, about 55 ms a frame on 2 CPU cores at 256x80.
+            Off by default here, unlike :func:`run_sequence` and ``undeepvo infer``: this is the
+            streaming, camera-rate interface, and refinement costs several times the networks.
 
     Example::
 
@@ -285,7 +287,7 @@ def run_sequence(
     plot: bool = True,
     progress: bool = True,
     video=None,
-    refine: bool = False,
+    refine: bool = True,
 ) -> dict:
     """Odometry and depth over a whole sequence, written to ``out_dir``.
 
@@ -301,7 +303,8 @@ def run_sequence(
         max_frames: use only the first frames. fps: timestamps for TUM output (see :func:`frame_times`).
         video: an ``.mp4`` path, or None: also write image | depth | top view of the trajectory so far
             per frame, at the input's frame rate (:class:`undeepvo.inference.video.TrajectoryVideo`).
-        refine: refine each pose photometrically on the predicted depth (:mod:`undeepvo.inference.refine`).
+        refine: refine each pose photometrically on the predicted depth (:mod:`undeepvo.inference.refine`;
+            the default, as in ``undeepvo infer``). False: the pose network alone, several times faster.
 
     The outputs are written into a temporary folder beside ``out_dir`` that replaces it once
     complete (a failed or interrupted run leaves ``out_dir`` as it was, never a partial result);
