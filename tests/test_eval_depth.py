@@ -96,6 +96,36 @@ def test_images_weigh_the_same_whatever_their_pixel_count():
     assert result["metrics"]["abs_rel"] == pytest.approx(0.5)  # (0 + 1) / 2, not 1 / 101
 
 
+def test_bands_pool_the_pixels_of_all_images_by_gt_distance():
+    # Two images; the far band 20 % too near, the middle one 10 % too far, the near one exact.
+    near = np.array([[2.0, 5.0, 10.0]])  # 10 m exactly is in (0, 10]
+    mid = np.array([[12.0, 25.0, 30.0]])
+    far = np.array([[50.0, 60.0, 80.0]])
+    gts = [np.concatenate([near, mid], 1), np.concatenate([far, np.zeros((1, 3))], 1)]
+    factor = [np.concatenate([np.ones((1, 3)), [[1.0, 1.1, 1.1]]], 1), np.concatenate([0.8 * np.ones((1, 3)), np.ones((1, 3))], 1)]
+    result = evaluate_depth_arrays(gts, [g * f for g, f in zip(gts, factor)])
+    bands = {(b["min_m"], b["max_m"]): b for b in result["bands"]}
+    assert list(bands) == [(0.0, 10.0), (10.0, 20.0), (20.0, 40.0), (40.0, 80.0)]
+    assert [b["pixels"] for b in bands.values()] == [3, 1, 2, 3]
+    assert sum(b["share"] for b in bands.values()) == pytest.approx(1.0)
+    assert bands[(0.0, 10.0)]["abs_rel"] == 0.0 and bands[(0.0, 10.0)]["median_ratio"] == pytest.approx(1.0, abs=1e-3)
+    assert bands[(10.0, 20.0)]["abs_rel"] == 0.0
+    assert bands[(20.0, 40.0)]["abs_rel"] == pytest.approx(0.1) and bands[(20.0, 40.0)]["median_ratio"] == pytest.approx(1.1, rel=1e-3)
+    assert bands[(40.0, 80.0)]["abs_rel"] == pytest.approx(0.2) and bands[(40.0, 80.0)]["median_ratio"] == pytest.approx(0.8, rel=1e-3)
+    table = format_depth_table(result)
+    assert "by GT distance" in table and "40 - 80" in table and "0.800" in table
+
+
+def test_bands_end_at_max_depth_and_an_empty_band_has_no_ratio():
+    gt = np.array([[3.0, 4.0, 25.0]])
+    result = evaluate_depth_arrays([gt], [gt * 1.5], max_depth=30.0)
+    assert [(b["min_m"], b["max_m"]) for b in result["bands"]] == [(0.0, 10.0), (10.0, 20.0), (20.0, 30.0)]
+    empty = result["bands"][1]
+    assert empty["pixels"] == 0 and empty["abs_rel"] is None and empty["median_ratio"] is None
+    assert result["bands"][2]["median_ratio"] == pytest.approx(1.2, rel=1e-3)  # 37.5 m clipped to 30
+    assert "n/a" in format_depth_table(result)
+
+
 def test_image_without_valid_pixel_is_skipped_and_listed():
     gt = gt_map()
     result = evaluate_depth_arrays([gt, np.zeros_like(gt)], [gt, gt], names=["a", "b"])

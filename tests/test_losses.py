@@ -187,6 +187,25 @@ def test_full_loss_minimal_at_gt(scene):
     assert_minimum_at_gt(totals, "total loss")
 
 
+@pytest.mark.parametrize("trains_depth", [True, False])
+def test_temporal_terms_train_depth_only_when_asked(scene, trains_depth):
+    # Only the temporal terms weigh: their gradient reaches depth only with temporal_trains_depth,
+    # and the pose either way. The loss value itself does not change.
+    weights = {**DEFAULT_CONFIG["loss"], "num_scales": 1, "spatial_photometric": 0.0, "disparity_consistency": 0.0,
+               "pose_consistency": 0.0, "smoothness": 0.0, "temporal_trains_depth": trains_depth}
+    images = {k: scene[k] for k in ("left_k", "left_k1", "right_k", "right_k1")}
+    depths = {k: [(scene[f"d_{k}"] * 1.1).requires_grad_()] for k in images}
+    pose = matrix_to_pose_vec(scene["T_k_k1"]) + 0.01
+    poses = {"left": pose.clone().requires_grad_(), "right": matrix_to_pose_vec(scene["T_right_k_k1"]).requires_grad_()}
+    total = UnDeepVOLoss(weights)(images, depths, poses, scene["K"], scene["baseline"])[0]
+    total.backward()
+    depth_grad = sum(float(depths[k][0].grad.abs().sum()) if depths[k][0].grad is not None else 0.0 for k in images)
+    assert (depth_grad > 0) == trains_depth
+    assert float(poses["left"].grad.abs().sum()) > 0 and float(poses["right"].grad.abs().sum()) > 0
+    reference = UnDeepVOLoss({**weights, "temporal_trains_depth": True})(images, depths, poses, scene["K"], scene["baseline"])[0]
+    assert float(total) == pytest.approx(float(reference), rel=1e-6)
+
+
 def test_loss_is_finite_and_differentiable_with_masks_out_of_view(scene):
     # Depth so small that most pixels project outside the other view: masked, still finite.
     d = torch.full_like(scene["d_left_k"], 0.6).requires_grad_()

@@ -111,8 +111,11 @@ def test_a_short_training_run_lowers_the_loss(tiny_kitti, tmp_path):
     config = tiny_config()
     config["data"]["root"] = str(tiny_kitti)
     config["data"]["augment"] = False
+    # fp32, not the preset's "auto" (bf16 where the CPU has it), so the arithmetic and the margin do
+    # not depend on the host. 60 steps passed on Zen 4 hosts (bf16), but on an AVX2 Zen 3 they gave
+    # x0.88 (fp32) and x0.83 (emulated bf16); 100 steps in fp32 give x0.57 there, clear of x0.8.
     config["train"].update({"compile": False, "val_every": 0, "checkpoint_every": 1000, "log_every": 1000,
-                            "image_every": 0, "batch_size": 4})
+                            "image_every": 0, "batch_size": 4, "precision": "fp32"})
     config["data"]["val_sequences"] = []
     trainer = Trainer(config, tmp_path / "run", progress=False)
     batch = trainer._to_device(next(iter(trainer.loader)))
@@ -125,7 +128,7 @@ def test_a_short_training_run_lowers_the_loss(tiny_kitti, tmp_path):
         return value
 
     before = loss_on_batch()
-    trainer.run(steps=60)
+    trainer.run(steps=100)
     after = loss_on_batch()
     assert after < 0.8 * before, (before, after)
 

@@ -16,7 +16,7 @@ from conftest import tiny_config
 from undeepvo.models import build_models
 from undeepvo.models.layers import Conv2d
 from undeepvo.models.quantized import (
-    CastLayer, QdqConv2d, QdqLinear, activation_qparams, calibrate, fake_quantize, first_convolution, fold_batch_norms,
+    WEIGHT_MAX, CastLayer, QdqConv2d, QdqLinear, activation_qparams, calibrate, fake_quantize, first_convolution, fold_batch_norms,
     quantize_static, quantize_weight,
 )
 
@@ -45,7 +45,8 @@ def test_weights_are_symmetric_per_output_channel():
     w = torch.tensor([[[[1.0, -0.5]]], [[[0.01, 0.002]]]])  # two channels, very different ranges
     q, scale = quantize_weight(w)
     assert q.dtype == torch.int8 and scale.shape == (2,)
-    assert q[0].abs().max() == 127 and q[1].abs().max() == 127  # each channel uses its full range
+    # each channel uses its full range: 127, or 63 on a CPU without VNNI (models/quantized.weight_levels)
+    assert q[0].abs().max() == WEIGHT_MAX and q[1].abs().max() == WEIGHT_MAX
     back = q.float() * scale[:, None, None, None]
     assert ((back - w).abs().reshape(2, -1).amax(1) <= scale / 2 + 1e-9).all()
 

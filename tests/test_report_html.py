@@ -155,7 +155,8 @@ def test_odometry_page_in_chromium(odometry_page, tmp_path):
 def test_depth_page_in_chromium(depth_page, tmp_path):
     report = inspect_page(depth_page, tmp_path)
     check_loaded(report, images=3, videos=0)  # three strips: image | prediction | GT
-    assert check_cells(report["cells"], depth_page.parent) == 8  # images + 7 metrics
+    # images + 7 metrics, then 4 distance bands x (Abs Rel, median ratio), each checked against the JSON
+    assert check_cells(report["cells"], depth_page.parent) == 8 + 8
 
 
 @needs_chromium

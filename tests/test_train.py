@@ -139,6 +139,8 @@ def test_short_run_writes_config_checkpoint_logs_and_validation(tiny_kitti, tmp_
     assert any((out / "tensorboard").iterdir())
     val = summary["val"]
     assert val["frames"] == 4 and 0 <= val["abs_rel"] and "trans_ratio_median" in val
+    ratios = [key for key in val if key.startswith("depth_ratio_")]
+    assert ratios and all(val[key] > 0 for key in ratios)  # the far-band check of issue 9, while training
 
 
 def test_sigkill_then_resume_matches_uninterrupted_run(tiny_kitti, tmp_path):

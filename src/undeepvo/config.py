@@ -93,6 +93,13 @@ DEFAULT_CONFIG: dict = {
         # 0.149 / 0.148 in depth, 0.149 / 0.149 in disparity, and the 40-80 m band 24 % too near in both.
         "smoothness_space": "depth",
         "temporal_both_sides": True,  # temporal terms on the right sequence too
+        # Whether the temporal terms (photometric, registration) also train the depth network (the
+        # paper), or only the pose network, with depth detached in their warps. Why the switch: on
+        # the cpu preset (2,000 steps from seed 0, world seed 0, held-out 09 / 10) the temporal terms
+        # switched off entirely gave Abs Rel 0.132 / 0.132 against 0.143 / 0.144, and a 40-80 m band
+        # 0.85 / 0.84 of GT against 0.77 / 0.78: a pose network still learning pulls depth towards
+        # its own motion errors. The A/B of this switch itself (pose still trained) is pending.
+        "temporal_trains_depth": True,
     },
     "train": {
         "batch_size": 8,
@@ -384,6 +391,7 @@ SCHEMA: dict[str, dict[str, Value]] = {
         "smoothness": _WEIGHT,
         "smoothness_space": _choice("depth", "disparity"),
         "temporal_both_sides": _BOOL,
+        "temporal_trains_depth": _BOOL,
     },
     "train": {
         "batch_size": _int(1),

@@ -143,7 +143,10 @@ def export_compiled(depth_net: nn.Module, pose_net: nn.Module, out_dir, precisio
             calibration = load_calibration(None, (W, H))
         log(f"calibrating the int8 ranges on {calibration[2]['pairs']} pairs of {calibration[2]['source']}")
         depth_copy, pose_copy, float_layers = quantized_networks(depth_net, pose_net, calibration[0], calibration[1])
-        extra = {"quantization": {**QUANTIZATION, "float_convolutions": float_layers}, "calibration": calibration[2]}
+        from undeepvo.models.quantized import WEIGHT_MAX
+
+        extra = {"quantization": {**QUANTIZATION, "weight_codes": f"{-WEIGHT_MAX - 1} to {WEIGHT_MAX}", "float_convolutions": float_layers},
+                 "calibration": calibration[2]}
     else:
         depth_copy, pose_copy = (copy.deepcopy(net).eval().to(dtype) for net in (depth_net, pose_net))
     jobs = (

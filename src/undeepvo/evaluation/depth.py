@@ -11,6 +11,12 @@ Over a set: each metric is the mean of the per-image values (monodepth conventio
 weighs the same, whatever its number of valid pixels). Images without a valid GT pixel are
 skipped and listed.
 
+Distance bands (not in monodepth2; where a metric depth network goes wrong is rarely uniform): the
+valid pixels of all images pooled by GT depth into ``(0, 10], (10, 20], (20, 40], (40, 80]`` m (the
+last band ends at ``max_depth``), each with its share of the pixels, its Abs Rel and the median
+ratio ``pred / gt``. A median ratio of 0.8 in the far band says the far scene comes out 20 % too
+near, which a single Abs Rel cannot show.
+
 Crops are the fractional boxes ``[top, bottom, left, right]`` of ``(H, W)`` used by
 monodepth2's ``evaluate_depth.py`` (``garg``) and monodepth's ``evaluation_utils`` (``eigen``),
 truncated to integers as they do.
@@ -37,6 +43,11 @@ CROPS = {
     "eigen": (0.3324324, 0.91351351, 0.0359477, 0.96405229),
 }
 METRIC_NAMES = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
+BAND_EDGES_M = (0.0, 10.0, 20.0, 40.0, 80.0)
+# The median ratio of a band comes from a histogram of log(pred / gt): bins of 1e-3 (0.1 %) over
+# ratios 1/20 to 20, so a whole test set needs no list of every pixel. An odd number of bins puts
+# ratio 1 at the centre of one, so a perfect prediction reads 1.000.
+_LOG_RATIO_BINS = np.linspace(-np.log(20.0), np.log(20.0), 5992)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -106,6 +117,19 @@ def evaluate_depth_image(
         ``{**metrics, "valid_pixels", "scale"}`` (``scale`` is 1 without median scaling), or
         ``None`` when the image has no valid GT pixel.
     """
+    matched = _scored_pixels(gt, pred, min_depth, max_depth, crop, median_scaling)
+    if matched is None:
+        return None
+    return _image_result(*matched)
+
+
+def _image_result(g: np.ndarray, p: np.ndarray, scale: float) -> dict:
+    return {**depth_errors(g, p), "valid_pixels": int(g.size), "scale": scale}
+
+
+def _scored_pixels(gt, pred, min_depth, max_depth, crop, median_scaling):
+    """``(g, p, scale)``: the valid GT pixels ``(M,)`` and their predictions, scaled and clipped as
+    the metrics see them; None when the image has no valid GT pixel."""
     gt = np.asarray(gt)
     pred = np.asarray(pred)
     if gt.ndim != 2 or pred.shape != gt.shape:
@@ -121,8 +145,64 @@ def evaluate_depth_image(
         # a prediction that is 0 on every valid pixel cannot be scaled; clipping then decides
         scale = float(np.median(g) / median_pred) if median_pred > 0 else 1.0
         p = p * scale
-    p = np.clip(p, min_depth, max_depth)
-    return {**depth_errors(g, p), "valid_pixels": int(mask.sum()), "scale": scale}
+    return g, np.clip(p, min_depth, max_depth), scale
+
+
+def band_edges(max_depth: float = MAX_DEPTH_M, edges=BAND_EDGES_M) -> list[float]:
+    """The band edges in metres up to ``max_depth``: ``edges`` below it, then ``max_depth``."""
+    return [e for e in edges if e < max_depth] + [float(max_depth)]
+
+
+class DepthBands:
+    """Pooled per-band statistics of matched depths, added one image at a time.
+
+    A pixel with GT ``g`` falls in band ``i`` when ``edges[i] < g <= edges[i + 1]``.
+    """
+
+    def __init__(self, edges):
+        self.edges = [float(e) for e in edges]
+        if len(self.edges) < 2 or any(b <= a for a, b in zip(self.edges, self.edges[1:])):
+            raise ValueError(f"band edges must rise, got {edges}")
+        n = len(self.edges) - 1
+        self.count = np.zeros(n, dtype=np.int64)
+        self.abs_rel_sum = np.zeros(n)
+        self.log_ratio_hist = np.zeros((n, len(_LOG_RATIO_BINS) - 1), dtype=np.int64)
+
+    def add(self, g: np.ndarray, p: np.ndarray) -> None:
+        """Matched GT and predicted depths ``(M,)``, metres (as :func:`depth_errors` takes them)."""
+        band = np.searchsorted(self.edges, g, side="left") - 1  # edges[i] < g <= edges[i + 1]
+        keep = (band >= 0) & (band < len(self.count))
+        band, g, p = band[keep], g[keep], p[keep]
+        self.count += np.bincount(band, minlength=len(self.count))
+        self.abs_rel_sum += np.bincount(band, weights=np.abs(g - p) / g, minlength=len(self.count))
+        log_ratio = np.clip(np.log(p / g), _LOG_RATIO_BINS[0], _LOG_RATIO_BINS[-1])
+        bin_index = np.clip(np.searchsorted(_LOG_RATIO_BINS, log_ratio, side="right") - 1, 0, len(_LOG_RATIO_BINS) - 2)
+        bins = self.log_ratio_hist.shape[1]
+        self.log_ratio_hist += np.bincount(band * bins + bin_index, minlength=self.log_ratio_hist.size).reshape(-1, bins)
+
+    def summary(self) -> list[dict]:
+        """Per band: ``{"min_m", "max_m", "pixels", "share", "abs_rel", "median_ratio"}``, the last
+        two None for an empty band; ``median_ratio`` (pred / gt) is exact to about 0.1 %."""
+        total = max(int(self.count.sum()), 1)
+        rows = []
+        for i, n in enumerate(self.count):
+            row = {"min_m": self.edges[i], "max_m": self.edges[i + 1], "pixels": int(n), "share": float(n / total),
+                   "abs_rel": None, "median_ratio": None}
+            if n:
+                row["abs_rel"] = float(self.abs_rel_sum[i] / n)
+                row["median_ratio"] = float(np.exp(_histogram_median(self.log_ratio_hist[i], _LOG_RATIO_BINS)))
+            rows.append(row)
+        return rows
+
+
+def _histogram_median(counts: np.ndarray, bins: np.ndarray) -> float:
+    """Median of the values counted in ``counts`` over ``bins`` (linear within the bin)."""
+    cumulative = np.cumsum(counts)
+    half = cumulative[-1] / 2.0
+    i = int(np.searchsorted(cumulative, half, side="left"))
+    before = cumulative[i - 1] if i else 0
+    fraction = (half - before) / counts[i] if counts[i] else 0.5
+    return float(bins[i] + fraction * (bins[i + 1] - bins[i]))
 
 
 def evaluate_depth_arrays(
@@ -148,7 +228,8 @@ def evaluate_depth_arrays(
     Returns:
         ``{"metrics": {abs_rel, sq_rel, rmse, rmse_log, a1, a2, a3}, "num_images", "valid_pixels",
         "skipped_images", "crop", "min_depth", "max_depth", "averaging", "scaling": {"median_scaling",
-        "scale_mean", "scale_std"}}``; metrics are means over images.
+        "scale_mean", "scale_std"}, "bands": [...]}``; metrics are means over images, ``bands``
+        (:meth:`DepthBands.summary`) pools the pixels of all images by GT distance.
     """
     if crop is not None and crop not in CROPS:
         raise ValueError(f"crop must be one of {sorted(CROPS)} or None, got {crop!r}")
@@ -156,17 +237,19 @@ def evaluate_depth_arrays(
         raise ValueError(f"{len(gt_list)} GT depth maps but {len(pred_list)} predictions")
     names = list(names) if names is not None else [f"{i:06d}" for i in range(len(gt_list))]
     per_image, skipped = [], []
+    bands = DepthBands(band_edges(max_depth))
     for i, name in enumerate(names):
         gt, pred = np.asarray(gt_list[i]), np.asarray(pred_list[i])
         if gt.shape != pred.shape:
             raise DataError(f"frame {name}: prediction is {_size(pred)} but its GT is {_size(gt)}")
         if not np.all(np.isfinite(pred)):
             raise DataError(f"frame {name}: prediction has non-finite values (nan or inf)")
-        result = evaluate_depth_image(gt, pred, min_depth, max_depth, crop, median_scaling)
-        if result is None:
+        matched = _scored_pixels(gt, pred, min_depth, max_depth, crop, median_scaling)
+        if matched is None:
             skipped.append(name)
-        else:
-            per_image.append(result)
+            continue
+        per_image.append(_image_result(*matched))
+        bands.add(*matched[:2])
     if not per_image:
         raise DataError(f"no image with a valid GT pixel in ({min_depth:g}, {max_depth:g}] m among {len(names)}")
     scales = np.array([r["scale"] for r in per_image])
@@ -184,6 +267,7 @@ def evaluate_depth_arrays(
             "scale_mean": float(scales.mean()),
             "scale_std": float(scales.std()),
         },
+        "bands": bands.summary(),
     }
 
 

@@ -417,7 +417,16 @@ def depth_table(result: dict, source: str, label: str = "") -> str:
     scaling = "per-image median scaling" if median else "no scaling (metric depth as predicted)"
     caption = (f"GT in ({result['min_depth']:g}, {result['max_depth']:g}] m, "
                f"{'crop ' + result['crop'] if result['crop'] else 'no crop'}, {scaling}; means over images")
-    return metrics_table(["sequence", "images", *labels], [row], f"depth-{label}" if label else "depth", caption)
+    table = metrics_table(["sequence", "images", *labels], [row], f"depth-{label}" if label else "depth", caption)
+    if not result.get("bands"):
+        return table
+    band_rows = [[esc(f"{b['min_m']:g}-{b['max_m']:g}"), Num(100 * b["share"], 1),
+                  Num(b["abs_rel"], 4, source, f"bands/{i}/abs_rel"), Num(b["median_ratio"], 3, source, f"bands/{i}/median_ratio")]
+                 for i, b in enumerate(result["bands"])]
+    bands = metrics_table(["GT distance (m)", "pixels (%)", "Abs Rel", "median pred / GT"], band_rows,
+                          f"depth-bands-{label}" if label else "depth-bands",
+                          "by GT distance: the valid pixels of all images pooled (below 1: too near)")
+    return table + bands
 
 
 def depth_sections(results: dict[str, dict], sources: dict[str, str], strips: list[tuple[str, object]]) -> list[str]:

@@ -128,6 +128,12 @@ def format_depth_table(result: dict) -> str:
         "".join(f"{label:>10}" for label in labels),
         "".join(_num(result["metrics"][n], 4, 10) for n in names),
     ]
+    if result.get("bands"):
+        lines += ["by GT distance (the pixels of all images pooled):",
+                  f"{'band (m)':>12}{'pixels':>10}{'abs_rel':>10}{'median pred/GT':>16}"]
+        for band in result["bands"]:
+            lines.append(f"{band['min_m']:>6g} - {band['max_m']:<3g}{100 * band['share']:>9.1f}%"
+                         f"{_num(band['abs_rel'], 4, 10)}{_num(band['median_ratio'], 3, 16)}")
     if result.get("skipped_images"):
         lines.append(f"skipped (no valid GT pixel): {', '.join(result['skipped_images'])}")
     return "\n".join(lines)

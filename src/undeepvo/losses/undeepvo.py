@@ -90,9 +90,12 @@ def undeepvo_loss(images: dict, depths: dict, poses: dict, K: torch.Tensor, base
         sums["spatial_photometric"] = sums["spatial_photometric"] + photo
         sums["disparity_consistency"] = sums["disparity_consistency"] + disparity_consistency_loss(disp_l, disp_r, groups=2)
         # Temporal: the left and the right sequence (each both directions, see temporal_losses).
+        # Without temporal_trains_depth the temporal terms train the pose network only: depth is
+        # then learnt from the stereo terms alone, as a constant during the temporal warps.
+        d_t = d if weights.get("temporal_trains_depth", True) else {name: v.detach() for name, v in d.items()}
         photo, geo, synth_k, _ = temporal_losses(
             _stack(img, *(f"{side}_k" for side in sides)), _stack(img, *(f"{side}_k1" for side in sides)),
-            _stack(d, *(f"{side}_k" for side in sides)), _stack(d, *(f"{side}_k1" for side in sides)),
+            _stack(d_t, *(f"{side}_k" for side in sides)), _stack(d_t, *(f"{side}_k1" for side in sides)),
             torch.cat([T[side] for side in sides]), K_s.repeat(len(sides), 1, 1), weights["ssim_weight"],
             weights.get("relative_registration", True), groups=len(sides),
         )

@@ -59,7 +59,22 @@ def check_available() -> None:
 
 
 QUANT_MIN, QUANT_MAX = 0, 255  # uint8 activations
-WEIGHT_MAX = 127  # int8 weights, symmetric per output channel
+
+
+def weight_levels() -> int:
+    """The largest int8 weight code on this CPU: 127, or 63 (7 bits) where it has neither VNNI nor AMX.
+
+    Without them, oneDNN's int8 convolution (AVX2, ``vpmaddubsw``) adds pairs of u8 x s8 products
+    in int16, which saturates unless one factor loses a bit. Measured on a Zen 3 (AVX2): a compiled
+    two-layer network was off its QDQ reference by up to 17 % of its output range with 8-bit weights,
+    and by 3e-7 with 7-bit ones (7-bit inputs instead also fixed it, but the pose network needs its
+    inputs' fine detail). ONNX Runtime's ``reduce_range`` (export_quantize.py) is the same cure.
+    """
+    probes = [getattr(torch.cpu, name, None) for name in ("_is_vnni_supported", "_is_amx_tile_supported")]
+    return 127 if any(probe() for probe in probes if probe is not None) else 63
+
+
+WEIGHT_MAX = weight_levels()  # int8 weights, symmetric per output channel (7 bits without VNNI: see above)
 
 
 def activation_qparams(low: float, high: float) -> tuple[float, int]:

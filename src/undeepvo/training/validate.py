@@ -100,7 +100,8 @@ def validate_sequences(depth_net, pose_net, root, sequences, train_camera: Camer
         pose_frames: frames per sequence the trajectory is estimated over (0: all).
         cache: a dict that keeps the resized frames and the GT depth between calls (validation runs many times).
 
-    Returns a flat dict: ``abs_rel``, ``sq_rel``, ``rmse``, ``rmse_log``, ``a1``..``a3`` (depth);
+    Returns a flat dict: ``abs_rel``, ``sq_rel``, ``rmse``, ``rmse_log``, ``a1``..``a3`` and
+    ``depth_ratio_<lo>_<hi>m`` (the median pred / GT of each distance band) (depth);
     ``trans_ratio_median``, ``trans_err_m``, ``rot_err_deg`` (frame to frame); the keys of
     :func:`trajectory_metrics`; ``frames``.
     """
@@ -126,7 +127,13 @@ def validate_sequences(depth_net, pose_net, root, sequences, train_camera: Camer
             est_traj[name] = chain_poses(rel)
     out: dict = {"frames": frames}
     if gt_depths:
-        out.update(evaluate_depth_predictions(gt_depths, pred_depths)["metrics"])
+        depth = evaluate_depth_predictions(gt_depths, pred_depths)
+        out.update(depth["metrics"])
+        # The median pred / GT per distance band: a far scene that comes out too near shows here
+        # while training, not only after it (a single Abs Rel hides which band is wrong).
+        for band in depth["bands"]:
+            if band["median_ratio"] is not None:
+                out[f"depth_ratio_{band['min_m']:g}_{band['max_m']:g}m"] = band["median_ratio"]
     if gt_rel:
         out.update(pose_ratio_metrics(np.concatenate(gt_rel), np.concatenate(pred_rel)))
         out.update(trajectory_metrics(gt_traj, est_traj))
