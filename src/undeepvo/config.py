@@ -98,7 +98,9 @@ DEFAULT_CONFIG: dict = {
         # the cpu preset (2,000 steps from seed 0, world seed 0, held-out 09 / 10) the temporal terms
         # switched off entirely gave Abs Rel 0.132 / 0.132 against 0.143 / 0.144, and a 40-80 m band
         # 0.85 / 0.84 of GT against 0.77 / 0.78: a pose network still learning pulls depth towards
-        # its own motion errors. The A/B of this switch itself (pose still trained) is pending.
+        # its own motion errors. This switch (pose still trained) kept that depth gain: 0.132 / 0.132,
+        # far band 0.85 / 0.85; but the pose network alone validated worse (t_rel 26.3 against 20.3 %,
+        # 9 of 10 turns right against 10), so it stays off until a full-length run settles it.
         "temporal_trains_depth": True,
     },
     "train": {
