@@ -61,6 +61,9 @@ def undeepvo_loss(images: dict, depths: dict, poses: dict, K: torch.Tensor, base
     num_scales = int(weights["num_scales"])
     full_resolution = bool(weights["full_resolution"])
     smoothness_space = weights["smoothness_space"]
+    # Without temporal_trains_depth the temporal terms train the pose network only: depth is then
+    # learnt from the stereo terms alone, as a constant during the temporal warps.
+    temporal_trains_depth = bool(weights.get("temporal_trains_depth", True))
     H, W = images["left_k"].shape[-2:]
     sums = {name: images["left_k"].new_zeros(()) for name in TERMS}
     sides = ("left", "right") if weights.get("temporal_both_sides", True) else ("left",)
@@ -90,9 +93,7 @@ def undeepvo_loss(images: dict, depths: dict, poses: dict, K: torch.Tensor, base
         sums["spatial_photometric"] = sums["spatial_photometric"] + photo
         sums["disparity_consistency"] = sums["disparity_consistency"] + disparity_consistency_loss(disp_l, disp_r, groups=2)
         # Temporal: the left and the right sequence (each both directions, see temporal_losses).
-        # Without temporal_trains_depth the temporal terms train the pose network only: depth is
-        # then learnt from the stereo terms alone, as a constant during the temporal warps.
-        d_t = d if weights.get("temporal_trains_depth", True) else {name: v.detach() for name, v in d.items()}
+        d_t = d if temporal_trains_depth else {name: v.detach() for name, v in d.items()}
         photo, geo, synth_k, _ = temporal_losses(
             _stack(img, *(f"{side}_k" for side in sides)), _stack(img, *(f"{side}_k1" for side in sides)),
             _stack(d_t, *(f"{side}_k" for side in sides)), _stack(d_t, *(f"{side}_k1" for side in sides)),
