@@ -94,13 +94,9 @@ DEFAULT_CONFIG: dict = {
         "smoothness_space": "depth",
         "temporal_both_sides": True,  # temporal terms on the right sequence too
         # Whether the temporal terms (photometric, registration) also train the depth network (the
-        # paper), or only the pose network, with depth detached in their warps. Why the switch: on
-        # the cpu preset (2,000 steps from seed 0, world seed 0, held-out 09 / 10) the temporal terms
-        # switched off entirely gave Abs Rel 0.132 / 0.132 against 0.143 / 0.144, and a 40-80 m band
-        # 0.85 / 0.84 of GT against 0.77 / 0.78: a pose network still learning pulls depth towards
-        # its own motion errors. This switch (pose still trained) kept that depth gain: 0.132 / 0.132,
-        # far band 0.85 / 0.85; but the pose network alone validated worse (t_rel 26.3 against 20.3 %,
-        # 9 of 10 turns right against 10), so it stays off until a full-length run settles it.
+        # paper), or only the pose network, with depth detached in their warps. The cpu preset sets
+        # false: a pose network still learning pulls depth towards its own motion errors (measured
+        # there; see the preset below and the README's "Deliberate choices").
         "temporal_trains_depth": True,
     },
     "train": {
@@ -152,6 +148,12 @@ PRESETS: dict[str, dict] = {
         # near the scenes' median depth. Measured (2,000 steps, world seed 0, same seed and threads):
         # held-out Abs Rel 0.1447 / 0.1450 against 0.1478 / 0.1474 with 100 m; run-to-run noise 0.001.
         "model": {"width": 0.25, "pose_width": 0.5, "norm": "batch", "padding": "replicate", "max_depth": 400.0},
+        # Depth learns from the stereo terms, the temporal terms train the pose network only. At 2,000
+        # steps from seed 0 (world seed 0, held-out 09 / 10): Abs Rel 0.132 / 0.132 against 0.143 / 0.144,
+        # the 40-80 m band 0.85 / 0.85 of GT against 0.77 / 0.78. At 55 minutes (4,523 steps, fp32):
+        # 0.113 / 0.116 against 0.126 / 0.127, with every pose criterion of issue 9 still met by the
+        # refined poses (t_rel 6.3 %, r_rel 2.3, all 10 turns right).
+        "loss": {"temporal_trains_depth": False},
         # channels_last: oneDNN's convolutions run NHWC natively, and contiguous (NCHW) tensors are
         # reordered on every call. Measured on 2 cores of a Zen 4 EPYC (bf16, compiled loss, one
         # process, steps interleaved): 0.597 -> 0.468 s a step; eager bf16 0.663 -> 0.581, fp32 0.746 -> 0.656.
