@@ -151,8 +151,9 @@ PRESETS: dict[str, dict] = {
         # Depth learns from the stereo terms, the temporal terms train the pose network only. At 2,000
         # steps from seed 0 (world seed 0, held-out 09 / 10): Abs Rel 0.132 / 0.132 against 0.143 / 0.144,
         # the 40-80 m band 0.85 / 0.85 of GT against 0.77 / 0.78. At 55 minutes (4,523 steps, fp32):
-        # 0.113 / 0.116 against 0.126 / 0.127, with every pose criterion of issue 9 still met by the
-        # refined poses (t_rel 6.3 %, r_rel 2.3, all 10 turns right).
+        # 0.113 / 0.116 against 0.126 / 0.127 (seed 0), 0.111 / 0.115 against 0.132 / 0.133 (seed 1,
+        # 4,916 steps), with every pose criterion of issue 9 still met by the refined poses (t_rel 6.3 /
+        # 5.5 %, r_rel 2.3 / 2.2, all 10 turns right on both seeds).
         "loss": {"temporal_trains_depth": False},
         # channels_last: oneDNN's convolutions run NHWC natively, and contiguous (NCHW) tensors are
         # reordered on every call. Measured on 2 cores of a Zen 4 EPYC (bf16, compiled loss, one
