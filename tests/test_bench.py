@@ -28,6 +28,7 @@ from undeepvo.bench import (
     seconds_per_call,
 )
 from undeepvo.bench.inference import AOTI_INT8_VARIANT, AOTI_PRECISIONS
+from undeepvo.bench.report import targets_met
 from undeepvo.cli import main
 from undeepvo.errors import ConfigError
 from undeepvo.models import DepthNet, PoseNet
@@ -69,6 +70,9 @@ def assert_model_report(report: dict, batch: int):
     assert set(report["targets"]) == set(TARGETS)
     for key, t in report["targets"].items():
         assert t["target"] == TARGETS[key] and t["value"] == report[key] and isinstance(t["met"], bool)
+    for key, net in (("pose_hz", "pose"), ("full_hz", "full")):
+        t = report["targets"][key]
+        assert t["ceiling"] == report["ceiling_hz"][net] and t["reachable"] == (t["ceiling"] >= t["target"])
 
 
 def test_quick_bench_cli_writes_the_documented_json(tmp_path, capsys):
@@ -80,6 +84,13 @@ def test_quick_bench_cli_writes_the_documented_json(tmp_path, capsys):
     result = json.loads(out.read_text())
 
     assert_model_report(result, batch=2)
+    # The ceiling: each rate at 100 % of the fastest peak of the run (both models share the peaks).
+    peaks = {key: result[key] for key in ("matmul_peak_gflops", "matmul_peak_gflops_bf16", "matmul_peak_gops_int8", "matmul_peak_gops_int8_onednn")}
+    for model in (result, result["comparison"]):
+        assert model["ceiling_of"] == max(peaks, key=peaks.get)
+        for net in ("pose", "depth", "full"):
+            assert model["ceiling_hz"][net] * model["gflop_per_frame"][net] == pytest.approx(peaks[model["ceiling_of"]])
+    assert "ceiling at 100% of the fastest peak measured" in printed
     assert result["model"]["preset"] == "cpu" and result["model"]["width"] == 0.25 and result["model"]["size"] == [64, 32]
     assert positive_finite(result["matmul_peak_gflops"]) and positive_finite(result["matmul_peak_gflops_bf16"])
     assert positive_finite(result["matmul_peak_gops_int8"]) and positive_finite(result["matmul_peak_gops_int8_onednn"])
@@ -148,6 +159,18 @@ def test_parse_size():
     for bad in ("416", "x128", "8x8", "a x b"):
         with pytest.raises(ConfigError):
             parse_size(bad)
+
+
+def test_a_target_above_the_arithmetic_ceiling_is_reported_out_of_reach():
+    # The paper preset on a 2-core AVX2 Zen 3 (stop 30): 12.8 GOP a frame against a 375 GOP/s
+    # int8 peak allows at most 29.3 Hz, under the 30 Hz target; 0.667 GOP allows 562 Hz of pose.
+    report = {"pose_hz": 247.0, "full_hz": 18.2, "peak_rss_mb": 336.0, "ceiling_hz": {"pose": 562.0, "depth": 30.9, "full": 29.3}}
+    t = targets_met(report)
+    assert t["pose_hz"] == {"target": 400.0, "value": 247.0, "met": False, "ceiling": 562.0, "reachable": True}
+    assert t["full_hz"] == {"target": 30.0, "value": 18.2, "met": False, "ceiling": 29.3, "reachable": False}
+    assert t["peak_rss_mb"] == {"target": 400.0, "value": 336.0, "met": True}
+    # A report without a ceiling (an older JSON) keeps the three plain entries.
+    assert "reachable" not in targets_met({"pose_hz": 1.0, "full_hz": 1.0, "peak_rss_mb": 1.0})["full_hz"]
 
 
 def test_peak_rss_is_the_child_process_own():

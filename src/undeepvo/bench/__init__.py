@@ -15,7 +15,9 @@ What is measured, for the networks at one input size (default 416x128, the paper
   ``torch.utils.flop_counter.FlopCounterMode``), the achieved GFLOP/s (FLOPs x rate) and that as a
   fraction of this machine's matrix-multiply peak measured in the same run, same thread count
   (fp32, bf16, int8 under ONNX Runtime for the ONNX int8 variants and int8 under oneDNN for the
-  compiled int8 one).
+  compiled int8 one). The **ceiling** is each rate at 100 % of the fastest of those peaks: a
+  target above it cannot be met on this machine at the model's multiply-add count, whatever the
+  setting (the ``targets`` entries say ``reachable``).
 * **Memory**: peak RSS of an inference-only process (a fresh subprocess that loads the model and
   runs batch-1 pose + depth), so the benchmark's own state does not inflate it. For ONNX Runtime
   the process imports only onnxruntime and NumPy, as a deployment would. The peak is read from

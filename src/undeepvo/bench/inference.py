@@ -331,7 +331,9 @@ def bench_model(depth_net, pose_net, *, config: dict, checkpoint=None, batch: in
     Returns a dict with ``pose_hz``, ``depth_hz``, ``full_hz``, ``peak_rss_mb`` (best setting,
     batch 1), ``best_variant``, ``variants`` (list of rate dicts), ``gflop_per_frame``, ``gflops``
     (achieved GFLOP/s per network at the best setting), ``peak_fraction`` (of the matmul peak of
-    the best setting's precision), ``peak_rss_mb_by_variant``, ``skipped``, ``params``.
+    the best setting's precision), ``ceiling_hz`` (pose, depth and full rates at 100 % of the
+    fastest peak in ``matmul_peaks``, named by ``ceiling_of``), ``peak_rss_mb_by_variant``,
+    ``skipped``, ``params``.
     """
     size = tuple(depth_net.size)
     with tempfile.TemporaryDirectory(prefix="undeepvo-bench-") as tmp:
@@ -351,6 +353,12 @@ def bench_model(depth_net, pose_net, *, config: dict, checkpoint=None, batch: in
     peak_name = "int8_onednn" if best["backend"] == "aoti" and best["precision"] == "int8" else best["precision"]
     peak_name = peak_name if peak_name in matmul_peaks else "fp32"
     achieved = {net: flops[net] * best[f"{net}_hz"] / 1e9 for net in ("pose", "depth", "full")}
+    # The arithmetic ceiling: each rate at 100 % of the fastest peak measured in this run, of any
+    # precision. Computing every multiply-add of the model, no setting can exceed it on this CPU
+    # (a large matrix product is the best case of these kernels), so a target above it is out of
+    # reach here, not merely unmet.
+    fastest = max(matmul_peaks, key=matmul_peaks.get)
+    ceiling = {net: matmul_peaks[fastest] * 1e9 / flops[net] for net in ("pose", "depth", "full")}
     return {
         "pose_hz": best["pose_hz"], "depth_hz": best["depth_hz"], "full_hz": best["full_hz"],
         "peak_rss_mb": rss[best["variant"]],
@@ -360,11 +368,18 @@ def bench_model(depth_net, pose_net, *, config: dict, checkpoint=None, batch: in
         "gflop_per_frame": {net: value / 1e9 for net, value in flops.items()},
         "gflops": achieved,
         "peak_fraction": {net: value / matmul_peaks[peak_name] for net, value in achieved.items()},
-        "peak_fraction_of": {"fp32": "matmul_peak_gflops", "bf16": "matmul_peak_gflops_bf16"}.get(peak_name, f"matmul_peak_gops_{peak_name}"),
+        "peak_fraction_of": peak_key(peak_name),
+        "ceiling_hz": ceiling,
+        "ceiling_of": peak_key(fastest),
         "peak_rss_mb_by_variant": rss,
         "onnx_handoff": handoff,
         "params": {"pose": _count(pose_net), "depth": _count(depth_net)},
     }
+
+
+def peak_key(name: str) -> str:
+    """The top-level JSON key of the matmul peak ``name`` ("fp32", "bf16", "int8", "int8_onednn")."""
+    return {"fp32": "matmul_peak_gflops", "bf16": "matmul_peak_gflops_bf16"}.get(name, f"matmul_peak_gops_{name}")
 
 
 def _count(module) -> int:

@@ -9,13 +9,22 @@ TARGETS = {"pose_hz": 400.0, "full_hz": 30.0, "peak_rss_mb": 400.0}
 TARGET_IS_MINIMUM = {"pose_hz": True, "full_hz": True, "peak_rss_mb": False}
 
 
+# The rate targets and the entry of the report's ``ceiling_hz`` that bounds each.
+CEILING_OF_TARGET = {"pose_hz": "pose", "full_hz": "full"}
+
+
 def targets_met(report: dict) -> dict:
-    """``{key: {"target", "value", "met"}}`` of :data:`TARGETS` for one model report."""
+    """``{key: {"target", "value", "met"}}`` of :data:`TARGETS` for one model report. The rate
+    targets also get ``ceiling`` (the report's ``ceiling_hz`` for that rate) and ``reachable``
+    (whether the target lies at or below it), where the report has a ceiling."""
     out = {}
     for key, target in TARGETS.items():
         value = report.get(key)
         met = None if value is None else (value >= target if TARGET_IS_MINIMUM[key] else value <= target)
         out[key] = {"target": target, "value": value, "met": met}
+        if key in CEILING_OF_TARGET and report.get("ceiling_hz"):
+            ceiling = report["ceiling_hz"][CEILING_OF_TARGET[key]]
+            out[key].update(ceiling=ceiling, reachable=ceiling >= target)
     return out
 
 
@@ -74,6 +83,15 @@ def _model_table(report: dict, model: dict) -> list[str]:
         verdict = {True: "met", False: "NOT met", None: "n/a"}[t[key]["met"]]
         checks.append(f"{label} {fmt_number(t[key]['value'])} {sign} {t[key]['target']:.0f} {unit}: {verdict}")
     lines.append("  targets (best setting, batch 1): " + "; ".join(checks))
+    if report.get("ceiling_hz"):
+        c = report["ceiling_hz"]
+        out_of_reach = [label for key, label in (("pose_hz", "pose"), ("full_hz", "full")) if t[key].get("reachable") is False]
+        lines.append(
+            f"  ceiling at 100% of the fastest peak measured ({report['ceiling_of']}): pose {fmt_number(c['pose'])} Hz, "
+            f"depth {fmt_number(c['depth'])} Hz, full {fmt_number(c['full'])} Hz"
+            + (f"; the {' and '.join(out_of_reach)} target{'s lie' if len(out_of_reach) > 1 else ' lies'} above it: "
+               "out of reach on this CPU at this model's multiply-add count" if out_of_reach else "")
+        )
     return lines
 
 
