@@ -262,6 +262,32 @@ def test_box_mean_both_forms_equal_avg_pool_with_gradients(monkeypatch, compilin
     torch.testing.assert_close(torch.autograd.grad(out, x, g)[0], torch.autograd.grad(ref, x, g)[0], rtol=0, atol=1e-12)
 
 
+def test_ssim_hand_written_gradient_equals_autograd(monkeypatch):
+    """Under torch.compile, SSIM's gradient for the synthesised view is hand-written
+    (_SSIMOfFirst); it must be autograd's, values and gradients, and pass gradcheck."""
+    from undeepvo.losses.photometric import _SSIMOfFirst, ssim
+
+    generator = torch.Generator().manual_seed(0)
+    x = torch.rand(2, 3, 6, 9, dtype=torch.float64, generator=generator, requires_grad=True)
+    y = torch.rand(2, 3, 6, 9, dtype=torch.float64, generator=generator)
+    g = torch.randn(2, 3, 6, 9, dtype=torch.float64, generator=generator)
+    ref = ssim(x, y)
+    ref_grad = torch.autograd.grad(ref, x, g)[0]
+    monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
+    out = ssim(x, y)
+    assert out.grad_fn is not None and "SSIMOfFirst" in type(out.grad_fn).__name__
+    torch.testing.assert_close(out, ref, rtol=0, atol=1e-12)
+    torch.testing.assert_close(torch.autograd.grad(out, x, g)[0], ref_grad, rtol=0, atol=1e-12)
+    assert torch.autograd.gradcheck(lambda t: _SSIMOfFirst.apply(t, y, 0.01**2, 0.03**2), (x,))
+    # A target that needs a gradient too keeps autograd's path, which gives both.
+    y.requires_grad_(True)
+    both = ssim(x, y)
+    assert "SSIMOfFirst" not in type(both.grad_fn).__name__
+    gx, gy = torch.autograd.grad(both, (x, y), g)
+    torch.testing.assert_close(gx, ref_grad, rtol=0, atol=1e-12)
+    assert gy.abs().sum() > 0
+
+
 @pytest.mark.parametrize("space", ["depth", "disparity"])
 def test_smoothness_is_scale_free_in_either_space(scene, space):
     d = scene["d_left_k"].clamp(max=80)

@@ -6,6 +6,12 @@ import torch
 import torch.nn.functional as F
 
 
+def _box_mean_views(x: torch.Tensor) -> torch.Tensor:
+    """The 3x3 box mean as the sum of 9 shifted views: ``(B, C, H, W)`` -> ``(B, C, H - 2, W - 2)``."""
+    H, W = x.shape[-2:]
+    return sum(x[..., i : H - 2 + i, j : W - 2 + j] for i in range(3) for j in range(3)) / 9.0
+
+
 def box_mean_3x3(x: torch.Tensor) -> torch.Tensor:
     """Means over 3x3 windows, no padding: ``(B, C, H, W)`` -> ``(B, C, H - 2, W - 2)``.
 
@@ -15,10 +21,61 @@ def box_mean_3x3(x: torch.Tensor) -> torch.Tensor:
     bf16, compiled loss, 2 cores: 0.427 -> 0.393 s a training step).
     """
     if torch.compiler.is_compiling():
-        H, W = x.shape[-2:]
-        return sum(x[..., i : H - 2 + i, j : W - 2 + j] for i in range(3) for j in range(3)) / 9.0
+        return _box_mean_views(x)
     box = torch.full((x.shape[1], 1, 3, 3), 1.0 / 9.0, dtype=x.dtype, device=x.device)
     return F.conv2d(x, box, groups=x.shape[1])
+
+
+def _ssim_parts(xp: torch.Tensor, yp: torch.Tensor, c1: float, c2: float):
+    """SSIM of reflection-padded ``(B, C, H + 2, W + 2)`` images, with the parts its gradient needs:
+    ``(ssim, mu_x, mu_y, A1, A2, B1, B2)``, each ``(B, C, H, W)``, where
+    ``ssim = A1 A2 / (B1 B2)``, ``A1 = 2 mu_x mu_y + c1``, ``A2 = 2 sigma_xy + c2``,
+    ``B1 = mu_x^2 + mu_y^2 + c1`` and ``B2 = sigma_x + sigma_y + c2``."""
+    mu_x, mu_y, xx, yy, xy = (_box_mean_views(t) for t in (xp, yp, xp * xp, yp * yp, xp * yp))
+    a1 = 2 * mu_x * mu_y + c1
+    a2 = 2 * (xy - mu_x * mu_y) + c2
+    b1 = mu_x**2 + mu_y**2 + c1
+    b2 = (xx - mu_x**2) + (yy - mu_y**2) + c2
+    return a1 * a2 / (b1 * b2), mu_x, mu_y, a1, a2, b1, b2
+
+
+class _SSIMOfFirst(torch.autograd.Function):
+    """SSIM with a hand-written gradient for ``x`` alone (``y``, the target view, is a constant).
+
+    For ``torch.compile`` only: autograd's own gradient filters the 15-channel stack of all five
+    statistics backwards and re-derives their forward values inside that loop; this one needs
+    three adjoint box filters, of ``d/d mu_x``, ``d/d E[x^2]`` and ``d/d E[xy]``. Inductor fuses
+    either, and the loss's forward + backward drops from 0.156 to 0.106 s, the compiled training
+    step from 0.516 to 0.459 s (cpu preset, fp32, 2-core Zen 3, interleaved in one process). The forward values are recomputed in the backward from
+    ``x`` and ``y`` instead of being stored: five fewer full-size tensors per call, at equal speed.
+    """
+
+    @staticmethod
+    def forward(ctx, x, y, c1, c2):
+        ctx.save_for_backward(x, y)
+        ctx.constants = (c1, c2)
+        pad = (1, 1, 1, 1)
+        return _ssim_parts(F.pad(x, pad, mode="reflect"), F.pad(y, pad, mode="reflect"), c1, c2)[0]
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, y = ctx.saved_tensors
+        c1, c2 = ctx.constants
+        pad = (1, 1, 1, 1)
+        xp, yp = F.pad(x, pad, mode="reflect"), F.pad(y, pad, mode="reflect")
+        s, mu_x, mu_y, a1, a2, b1, b2 = _ssim_parts(xp, yp, c1, c2)
+        den = b1 * b2
+        # d ssim / d (mu_x, E[x^2], E[xy]), holding the other local means fixed:
+        # sigma_x = E[x^2] - mu_x^2 and sigma_xy = E[xy] - mu_x mu_y both depend on mu_x.
+        d_mu_x = 2 * mu_y * (a2 - a1) / den - s * 2 * mu_x * (1 / b1 - 1 / b2)
+        d_xx = -s / b2
+        d_xy = 2 * a1 / den
+
+        def adjoint(g):  # of the valid box mean: (B, C, H, W) -> (B, C, H + 2, W + 2)
+            return _box_mean_views(F.pad(g, (2, 2, 2, 2)))
+
+        grad_xp = adjoint(grad * d_mu_x) + 2 * xp * adjoint(grad * d_xx) + yp * adjoint(grad * d_xy)
+        return torch.ops.aten.reflection_pad2d_backward(grad_xp, x, list(pad)), None, None, None
 
 
 def ssim(x: torch.Tensor, y: torch.Tensor, c1: float = 0.01**2, c2: float = 0.03**2) -> torch.Tensor:
@@ -29,9 +86,15 @@ def ssim(x: torch.Tensor, y: torch.Tensor, c1: float = 0.01**2, c2: float = 0.03
 
     Returns:
         ``(B, C, H, W)`` SSIM in [-1, 1] (1 = identical).
+
+    Under ``torch.compile``, with gradients for ``x`` only (the loss's case: the synthesised view
+    against a target image), the gradient is :class:`_SSIMOfFirst`'s, equal to autograd's to
+    float rounding (``tests/test_losses.py``).
     """
     if x.shape != y.shape or x.ndim != 4:
         raise ValueError(f"ssim expects two (B, C, H, W) tensors of one shape, got {tuple(x.shape)}, {tuple(y.shape)}")
+    if torch.compiler.is_compiling() and not y.requires_grad:
+        return _SSIMOfFirst.apply(x, y, c1, c2)
     C = x.shape[1]
     x = F.pad(x, (1, 1, 1, 1), mode="reflect")
     y = F.pad(y, (1, 1, 1, 1), mode="reflect")
