@@ -65,19 +65,27 @@ def main(argv=None) -> int:
     try:
         result = args.func(args)
     except Interrupted as exc:  # a clean stop, not an error
-        print(f"undeepvo {args.command}: {exc}", file=sys.stderr)
+        _say(f"undeepvo {args.command}: {exc}")
         return exc.exit_code
     except UndeepvoError as exc:
-        print(f"undeepvo {args.command}: error: {exc}", file=sys.stderr)
+        _say(f"undeepvo {args.command}: error: {exc}")
         return 2
     except KeyboardInterrupt as exc:
         terminated = isinstance(exc, Terminated)
-        print(f"undeepvo {args.command}: interrupted by {'SIGTERM' if terminated else 'SIGINT'}", file=sys.stderr)
+        _say(f"undeepvo {args.command}: interrupted by {'SIGTERM' if terminated else 'SIGINT'}")
         return 143 if terminated else 130
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
     return int(result or 0)
+
+
+def _say(line: str) -> None:
+    """Write ``line`` and its newline to stderr in one call. ``print`` writes them separately when
+    stderr is unbuffered (``PYTHONUNBUFFERED``), so the closing lines of the ranks of one torchrun
+    job, which share the pipe, could run together; one write of a short line to a pipe is atomic."""
+    sys.stderr.write(line + "\n")
+    sys.stderr.flush()
 
 
 def _install_sigterm():
