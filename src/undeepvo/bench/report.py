@@ -85,7 +85,7 @@ def _model_table(report: dict, model: dict) -> list[str]:
     lines.append("  targets (best setting, batch 1): " + "; ".join(checks))
     if report.get("ceiling_hz"):
         c = report["ceiling_hz"]
-        out_of_reach = [label for key, label in (("pose_hz", "pose"), ("full_hz", "full")) if t[key].get("reachable") is False]
+        out_of_reach = [net for key, net in CEILING_OF_TARGET.items() if t[key].get("reachable") is False]
         lines.append(
             f"  ceiling at 100% of the fastest peak measured ({report['ceiling_of']}): pose {fmt_number(c['pose'])} Hz, "
             f"depth {fmt_number(c['depth'])} Hz, full {fmt_number(c['full'])} Hz"

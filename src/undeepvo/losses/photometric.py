@@ -26,17 +26,20 @@ def box_mean_3x3(x: torch.Tensor) -> torch.Tensor:
     return F.conv2d(x, box, groups=x.shape[1])
 
 
-def _ssim_parts(xp: torch.Tensor, yp: torch.Tensor, c1: float, c2: float):
-    """SSIM of reflection-padded ``(B, C, H + 2, W + 2)`` images, with the parts its gradient needs:
-    ``(ssim, mu_x, mu_y, A1, A2, B1, B2)``, each ``(B, C, H, W)``, where
-    ``ssim = A1 A2 / (B1 B2)``, ``A1 = 2 mu_x mu_y + c1``, ``A2 = 2 sigma_xy + c2``,
-    ``B1 = mu_x^2 + mu_y^2 + c1`` and ``B2 = sigma_x + sigma_y + c2``."""
-    mu_x, mu_y, xx, yy, xy = (_box_mean_views(t) for t in (xp, yp, xp * xp, yp * yp, xp * yp))
+# SSIM's reflection padding: one pixel on each side, so its 3x3 windows cover the whole image.
+_SSIM_PAD = (1, 1, 1, 1)
+
+
+def _ssim_from_means(mu_x, mu_y, xx, yy, xy, c1: float, c2: float):
+    """SSIM from the five local means ``E[x], E[y], E[x^2], E[y^2], E[xy]`` (each ``(B, C, H, W)``),
+    with the parts its gradient needs: ``(ssim, A1, A2, B1, B2)``, where ``ssim = A1 A2 / (B1 B2)``,
+    ``A1 = 2 mu_x mu_y + c1``, ``A2 = 2 sigma_xy + c2``, ``B1 = mu_x^2 + mu_y^2 + c1`` and
+    ``B2 = sigma_x + sigma_y + c2``."""
     a1 = 2 * mu_x * mu_y + c1
     a2 = 2 * (xy - mu_x * mu_y) + c2
     b1 = mu_x**2 + mu_y**2 + c1
     b2 = (xx - mu_x**2) + (yy - mu_y**2) + c2
-    return a1 * a2 / (b1 * b2), mu_x, mu_y, a1, a2, b1, b2
+    return a1 * a2 / (b1 * b2), a1, a2, b1, b2
 
 
 class _SSIMOfFirst(torch.autograd.Function):
@@ -46,24 +49,29 @@ class _SSIMOfFirst(torch.autograd.Function):
     statistics backwards and re-derives their forward values inside that loop; this one needs
     three adjoint box filters, of ``d/d mu_x``, ``d/d E[x^2]`` and ``d/d E[xy]``. Inductor fuses
     either, and the loss's forward + backward drops from 0.156 to 0.106 s, the compiled training
-    step from 0.516 to 0.459 s (cpu preset, fp32, 2-core Zen 3, interleaved in one process). The forward values are recomputed in the backward from
-    ``x`` and ``y`` instead of being stored: five fewer full-size tensors per call, at equal speed.
+    step from 0.516 to 0.459 s (cpu preset, fp32, 2-core Zen 3, interleaved in one process). The
+    forward values are recomputed in the backward from ``x`` and ``y`` instead of being stored:
+    six fewer full-size tensors per call, at equal speed.
     """
+
+    @staticmethod
+    def _parts(x, y, c1, c2):
+        """``(xp, yp, ssim, mu_x, mu_y, A1, A2, B1, B2)`` of ``x`` and ``y`` ``(B, C, H, W)``."""
+        xp, yp = F.pad(x, _SSIM_PAD, mode="reflect"), F.pad(y, _SSIM_PAD, mode="reflect")
+        mu_x, mu_y, xx, yy, xy = (_box_mean_views(t) for t in (xp, yp, xp * xp, yp * yp, xp * yp))
+        s, a1, a2, b1, b2 = _ssim_from_means(mu_x, mu_y, xx, yy, xy, c1, c2)
+        return xp, yp, s, mu_x, mu_y, a1, a2, b1, b2
 
     @staticmethod
     def forward(ctx, x, y, c1, c2):
         ctx.save_for_backward(x, y)
         ctx.constants = (c1, c2)
-        pad = (1, 1, 1, 1)
-        return _ssim_parts(F.pad(x, pad, mode="reflect"), F.pad(y, pad, mode="reflect"), c1, c2)[0]
+        return _SSIMOfFirst._parts(x, y, c1, c2)[2]
 
     @staticmethod
     def backward(ctx, grad):
         x, y = ctx.saved_tensors
-        c1, c2 = ctx.constants
-        pad = (1, 1, 1, 1)
-        xp, yp = F.pad(x, pad, mode="reflect"), F.pad(y, pad, mode="reflect")
-        s, mu_x, mu_y, a1, a2, b1, b2 = _ssim_parts(xp, yp, c1, c2)
+        xp, yp, s, mu_x, mu_y, a1, a2, b1, b2 = _SSIMOfFirst._parts(x, y, *ctx.constants)
         den = b1 * b2
         # d ssim / d (mu_x, E[x^2], E[xy]), holding the other local means fixed:
         # sigma_x = E[x^2] - mu_x^2 and sigma_xy = E[xy] - mu_x mu_y both depend on mu_x.
@@ -75,7 +83,7 @@ class _SSIMOfFirst(torch.autograd.Function):
             return _box_mean_views(F.pad(g, (2, 2, 2, 2)))
 
         grad_xp = adjoint(grad * d_mu_x) + 2 * xp * adjoint(grad * d_xx) + yp * adjoint(grad * d_xy)
-        return torch.ops.aten.reflection_pad2d_backward(grad_xp, x, list(pad)), None, None, None
+        return torch.ops.aten.reflection_pad2d_backward(grad_xp, x, list(_SSIM_PAD)), None, None, None
 
 
 def ssim(x: torch.Tensor, y: torch.Tensor, c1: float = 0.01**2, c2: float = 0.03**2) -> torch.Tensor:
@@ -95,17 +103,11 @@ def ssim(x: torch.Tensor, y: torch.Tensor, c1: float = 0.01**2, c2: float = 0.03
         raise ValueError(f"ssim expects two (B, C, H, W) tensors of one shape, got {tuple(x.shape)}, {tuple(y.shape)}")
     if torch.compiler.is_compiling() and not y.requires_grad:
         return _SSIMOfFirst.apply(x, y, c1, c2)
-    C = x.shape[1]
-    x = F.pad(x, (1, 1, 1, 1), mode="reflect")
-    y = F.pad(y, (1, 1, 1, 1), mode="reflect")
-    stats = torch.cat([x, y, x * x, y * y, x * y], 1)
-    mu_x, mu_y, xx, yy, xy = box_mean_3x3(stats).split(C, 1)
-    sigma_x = xx - mu_x**2
-    sigma_y = yy - mu_y**2
-    sigma_xy = xy - mu_x * mu_y
-    num = (2 * mu_x * mu_y + c1) * (2 * sigma_xy + c2)
-    den = (mu_x**2 + mu_y**2 + c1) * (sigma_x + sigma_y + c2)
-    return num / den
+    x = F.pad(x, _SSIM_PAD, mode="reflect")
+    y = F.pad(y, _SSIM_PAD, mode="reflect")
+    # Eager: the five statistics stacked, so one depthwise convolution filters them all.
+    means = box_mean_3x3(torch.cat([x, y, x * x, y * y, x * y], 1)).split(x.shape[1], 1)
+    return _ssim_from_means(*means, c1, c2)[0]
 
 
 def photometric_error(synthesized: torch.Tensor, target: torch.Tensor, ssim_weight: float = 0.85) -> torch.Tensor:
