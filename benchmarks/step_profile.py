@@ -18,7 +18,6 @@ import numpy as np
 import torch
 
 from undeepvo.bench.training import build_train_step, random_training_batch
-from undeepvo.training.step import as_layout
 from undeepvo.config import resolve_config
 from undeepvo.data.dataset import StereoPairDataset
 from undeepvo.models.undeepvo import IMAGE_KEYS
@@ -34,7 +33,7 @@ def median_seconds(fn, repeats: int = 6) -> float:
 
 
 def profile(config: dict, compile: bool) -> dict:
-    batch = as_layout(random_training_batch(config), config["train"]["channels_last"])
+    batch = random_training_batch(config)
     step = build_train_step(config, compile)
     step(batch)  # compiles (fast path) and warms up
     step(batch)

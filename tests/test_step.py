@@ -9,7 +9,6 @@ import pytest
 import torch
 
 from undeepvo.bench import random_training_batch
-from undeepvo.training.step import as_layout
 from undeepvo.config import resolve_config
 from undeepvo.losses.undeepvo import TERMS, UnDeepVOLoss
 from undeepvo.models.undeepvo import UnDeepVO
@@ -59,14 +58,15 @@ def _assert_same_loss_and_gradients(ref, got, grad_rtol: float, param_rtol: floa
 
 @pytest.mark.slow
 def test_compiled_step_matches_eager_loss_terms_and_gradients():
-    """Loss and networks compiled against eager, in the cpu preset's channels_last layout (the one
-    in which replicate padding failed inductor's stride check): same loss, same gradients. Layout
+    """Loss and networks compiled against eager, with the cpu preset's channels_last networks (the
+    layout in which replicate padding failed inductor's stride check) on an NCHW batch, as the
+    trainer feeds them: same loss, same gradients. Layout
     against layout: test_channels_last_step_optimises_the_same_loss. The NCHW variant (the paper
     preset's layout) passes too, but a cold compile of each costs ~5 minutes on 2 cores, so the
     suite runs the preset that trains compiled by default on a CPU."""
     config = resolve_config("cpu", overrides=["data.size=[64, 32]", "train.batch_size=2"])
     assert config["train"]["channels_last"]
-    batch = as_layout(random_training_batch(config), True)
+    batch = random_training_batch(config)
     eager_model, eager = _step(config, compile=False)
     fast_model = copy.deepcopy(eager_model)
     eager_model, fast_model = (m.to(memory_format=torch.channels_last) for m in (eager_model, fast_model))
@@ -127,16 +127,20 @@ def test_auto_precision_is_bf16_only_where_the_device_computes_it_natively(monke
 
 
 def test_channels_last_step_optimises_the_same_loss():
-    """The cpu preset trains channels_last (a memory layout for oneDNN): same loss, same gradients."""
+    """The cpu preset trains channels_last networks (a memory layout for oneDNN) on the trainer's NCHW
+    batches: same loss, same gradients as NCHW networks. A channels_last batch gives them too (the
+    step hands the loss NCHW images either way)."""
     config = resolve_config("cpu", overrides=["data.size=[64, 32]", "train.batch_size=2"])
     assert config["train"]["channels_last"]
     batch = random_training_batch(config)
     nchw_model, nchw = _step(config, compile=False)
-    nhwc_model, nhwc = _step(config, compile=False, model=copy.deepcopy(nchw_model).to(memory_format=torch.channels_last))
-    nhwc_batch = as_layout(batch, channels_last=True)
-    assert nhwc_batch["left_k"].is_contiguous(memory_format=torch.channels_last)
+    nhwc_models = [copy.deepcopy(nchw_model).to(memory_format=torch.channels_last) for _ in range(2)]
     total_a, terms_a, _, _ = nchw.compute_loss(batch)
-    total_b, terms_b, _, _ = nhwc.compute_loss(nhwc_batch)
     total_a.backward()
-    total_b.backward()
-    _assert_same_loss_and_gradients((total_a, terms_a, nchw_model), (total_b, terms_b, nhwc_model), grad_rtol=1e-3)
+    nhwc_batch = {k: v.contiguous(memory_format=torch.channels_last) if v.ndim == 4 else v for k, v in batch.items()}
+    assert nhwc_batch["left_k"].is_contiguous(memory_format=torch.channels_last)
+    for fed, model in zip((batch, nhwc_batch), nhwc_models):
+        nhwc_model, nhwc = _step(config, compile=False, model=model)
+        total_b, terms_b, _, _ = nhwc.compute_loss(fed)
+        total_b.backward()
+        _assert_same_loss_and_gradients((total_a, terms_a, nchw_model), (total_b, terms_b, nhwc_model), grad_rtol=1e-3)

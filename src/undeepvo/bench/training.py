@@ -40,7 +40,7 @@ def random_training_batch(config: dict) -> dict:
 def build_train_step(config: dict, compile: bool, precision: str | None = None, channels_last: bool | None = None):
     """The trainer's step for ``config`` on the CPU, with fresh networks (seed 0) and Adam.
     ``precision``, ``channels_last``: override ``train.precision`` (None: that setting, resolved on
-    this machine) and ``train.channels_last`` (feed such a step :func:`~undeepvo.training.step.as_layout` batches)."""
+    this machine) and ``train.channels_last`` (the networks' layout; batches stay NCHW, as in the trainer)."""
     from undeepvo.losses.undeepvo import UnDeepVOLoss
     from undeepvo.models.undeepvo import UnDeepVO
     from undeepvo.training.step import TrainStep, adam
@@ -85,33 +85,28 @@ def bench_training(config: dict, *, fast: bool = True, warmup: int = 1, repeats:
     measured are None; ``fast_compiled`` is False when compilation failed and the fast step fell
     back to eager. Rates are medians over ``repeats`` interleaved steps of each path.
     """
-    from undeepvo.training.step import as_layout
-
     batch = random_training_batch(config)
     batch_size = config["train"]["batch_size"]
     precision = resolve_precision(config["train"]["precision"], "cpu")
     channels_last = bool(config["train"]["channels_last"])
     paths = {"eager": build_train_step(config, compile=False, precision="fp32", channels_last=False)}
-    batches = {"eager": batch}
     if precision != "fp32" or channels_last:
         paths["eager_precision"] = build_train_step(config, compile=False, precision=precision)
-        batches["eager_precision"] = as_layout(batch, channels_last)
     compile_seconds = None
     if fast:
         paths["fast"] = build_train_step(config, compile=True, precision=precision)
-        batches["fast"] = as_layout(batch, channels_last)
         log(f"training: compiling the fast path ({config['data']['size'][0]}x{config['data']['size'][1]}, "
             f"batch {batch_size}, {precision}; minutes on 2 cores)")
-        paths["fast"](batches["fast"])  # the compiling call
+        paths["fast"](batch)  # the compiling call
         compile_seconds = paths["fast"].compile_seconds
         log(f"training: compiled in {compile_seconds:.0f} s")
     for _ in range(warmup):
         for name, step in paths.items():
-            step(batches[name])
+            step(batch)
     times = {name: [] for name in paths}
     for _ in range(repeats):
         for name, step in paths.items():
-            times[name].append(_seconds(step, batches[name]))
+            times[name].append(_seconds(step, batch))
     rates = {name: batch_size / statistics.median(t) for name, t in times.items()}
     same_precision = rates.get("eager_precision", rates["eager"])
     m = config["model"]

@@ -27,14 +27,6 @@ from undeepvo.training.distributed import DistInfo, all_finite
 from undeepvo.utils.precision import autocast_context
 
 
-def as_layout(batch: dict, channels_last: bool) -> dict:
-    """``batch`` with its images (:data:`IMAGE_KEYS`, ``(B, 3, H, W)``) in the memory layout of
-    ``train.channels_last``; other entries unchanged."""
-    if not channels_last:
-        return batch
-    return {k: v.contiguous(memory_format=torch.channels_last) if k in IMAGE_KEYS else v for k, v in batch.items()}
-
-
 def adam(parameters, train_config: dict) -> torch.optim.Adam:
     """The paper's optimizer (Adam, ``train.lr``, ``train.betas``), in its fused implementation:
     one kernel over all parameters instead of several per tensor. Same update to float32 rounding
@@ -100,7 +92,11 @@ class TrainStep:
         """``(total, terms, visuals, depths)`` for ``batch``, with gradients."""
         with autocast_context(self.precision, self.dist.device.type):
             depths, poses = self._network(batch)
-        images = {k: batch[k] for k in IMAGE_KEYS}
+        # The loss's images in NCHW (a no-op for the trainer's batches, which stay NCHW even when the
+        # networks are channels_last: their first convolutions take either layout). Inductor's fused
+        # loss loops over channels_last 3-channel images ran 1.57x slower (cpu preset, Zen 5: 68 ->
+        # 107 ms forward + backward) and the whole compiled step 216 -> 191 ms.
+        images = {k: batch[k].contiguous() for k in IMAGE_KEYS}
         total, terms, visuals = self._loss(images, depths, poses, batch["K"], batch["baseline"])
         return total, terms, visuals, depths
 

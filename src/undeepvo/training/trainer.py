@@ -28,7 +28,7 @@ from undeepvo.training.distributed import DistInfo, barrier, cleanup, init_distr
 from undeepvo.training.interrupt import StopSignals, interrupted
 from undeepvo.training.run_folder import check_run_folder, clear_run_folder, with_absolute_paths
 from undeepvo.training.sampler import ResumableDistributedSampler
-from undeepvo.training.step import TrainStep, adam, as_layout, should_compile
+from undeepvo.training.step import TrainStep, adam, should_compile
 from undeepvo.utils.precision import resolve_precision
 from undeepvo.utils.progress import Progress
 
@@ -248,6 +248,8 @@ class Trainer:
         dev = self.dist.device
         self.model = UnDeepVO(self.config).to(dev)
         if self.tcfg["channels_last"]:
+            # The networks' weights only: the batch stays NCHW for the loss (training/step.py), and
+            # the first convolution of each network hands on channels_last activations.
             self.model = self.model.to(memory_format=torch.channels_last)
         self.loss_fn = UnDeepVOLoss(self.config["loss"])
         if self.dist.distributed:
@@ -316,8 +318,7 @@ class Trainer:
     # -- one step --------------------------------------------------------------------------
 
     def _to_device(self, batch: dict) -> dict:
-        moved = {key: value.to(self.dist.device, non_blocking=True) for key, value in batch.items()}
-        return as_layout(moved, self.tcfg["channels_last"])
+        return {key: value.to(self.dist.device, non_blocking=True) for key, value in batch.items()}
 
     def _build_step(self, compile: bool) -> None:
         self.step_fn = TrainStep(
