@@ -210,3 +210,42 @@ def test_gradcheck_stereo_warp_float64():
     source = torch.rand(1, 2, 3, 6, dtype=torch.float64, requires_grad=True)
     disp = (torch.rand(1, 1, 3, 6, dtype=torch.float64) + 0.3).requires_grad_()
     assert torch.autograd.gradcheck(lambda s, d: warp_stereo(s, d, True)[0], (source, disp), eps=1e-6, atol=1e-5)
+
+
+def test_opaque_grid_sample_of_the_compiled_warps_equals_grid_sample():
+    """Under torch.compile, sample_image calls grid_sample as one opaque op (geometry/warp.py) with
+    ATen's backward: same values and gradients as F.grid_sample, with and without a gradient for
+    the image (the stereo warps of disparity need one), and float64 gradcheck."""
+    import torch.nn.functional as F
+
+    from undeepvo.geometry.warp import _grid_sample_opaque
+
+    torch.manual_seed(0)
+    image = torch.rand(2, 3, 5, 7, dtype=torch.float64)
+    grid = (torch.rand(2, 4, 6, 2, dtype=torch.float64) * 2.4 - 1.2)  # some positions outside
+    for image_grad in (False, True):
+        a_img, b_img = image.clone().requires_grad_(image_grad), image.clone().requires_grad_(image_grad)
+        a_grid, b_grid = grid.clone().requires_grad_(), grid.clone().requires_grad_()
+        ref = F.grid_sample(a_img, a_grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        got = _grid_sample_opaque(b_img, b_grid)
+        assert torch.equal(ref, got)
+        weights = torch.rand_like(ref)
+        (ref * weights).sum().backward()
+        (got * weights).sum().backward()
+        assert torch.allclose(a_grid.grad, b_grid.grad, rtol=0, atol=1e-12)
+        if image_grad:
+            assert torch.allclose(a_img.grad, b_img.grad, rtol=0, atol=1e-12)
+        else:
+            assert b_img.grad is None
+    assert torch.autograd.gradcheck(_grid_sample_opaque, (image.clone().requires_grad_(), grid.clone().requires_grad_()),
+                                    eps=1e-6, atol=1e-6)
+    # Compiled, through sample_image (which calls the op only when compiling): it agrees with eager.
+    pix = torch.rand(2, 2, 6, 7) * torch.tensor([8.0, 6.0]).view(1, 2, 1, 1) - 1.0
+    image32 = image.float().requires_grad_()
+    pix_e, pix_c = pix.clone().requires_grad_(), pix.clone().requires_grad_()
+    eager = sample_image(image32, pix_e)[0]
+    compiled = torch.compile(lambda im, p: sample_image(im, p)[0], backend="aot_eager", fullgraph=True)(image32, pix_c)
+    assert torch.allclose(eager, compiled, atol=1e-6)
+    eager.sum().backward()
+    compiled.sum().backward()
+    assert torch.allclose(pix_e.grad, pix_c.grad, atol=1e-5)

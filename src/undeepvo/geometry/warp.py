@@ -35,6 +35,41 @@ def full_precision(fn):
     return wrapper
 
 
+@torch.library.custom_op("undeepvo::grid_sample_bilinear", mutates_args=())
+def _grid_sample_opaque(image: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+    """``F.grid_sample(image, grid)`` (bilinear, zero padding, ``align_corners=False``) as one opaque op.
+
+    For ``torch.compile`` only. Inductor otherwise inlines the bilinear gathers into every
+    consumer, and SSIM's 3x3 windows then re-derive each sample in 9 places (and for each of its
+    statistics); as an opaque op the sampled image is computed once, by ATen's kernel. Cpu-preset
+    training step, bf16, 2-core Zen 5, interleaved in one process: 230 -> 220 and 273 -> 260 ms
+    (two runs). Its backward is ATen's own ``grid_sampler_2d_backward``, which the compiled step
+    called already.
+    """
+    return F.grid_sample(image, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+
+
+@_grid_sample_opaque.register_fake
+def _(image, grid):
+    return image.new_empty(image.shape[0], image.shape[1], grid.shape[1], grid.shape[2])
+
+
+def _grid_sample_setup(ctx, inputs, output):
+    ctx.save_for_backward(*inputs)
+
+
+def _grid_sample_backward(ctx, grad):
+    image, grid = ctx.saved_tensors
+    # interpolation 0 = bilinear, padding 0 = zeros, align_corners False; output_mask (image, grid)
+    grad_image, grad_grid = torch.ops.aten.grid_sampler_2d_backward(
+        grad, image, grid, 0, 0, False, [ctx.needs_input_grad[0], ctx.needs_input_grad[1]]
+    )
+    return grad_image, grad_grid
+
+
+_grid_sample_opaque.register_autograd(_grid_sample_backward, setup_context=_grid_sample_setup)
+
+
 def _check(x: torch.Tensor, name: str, shape: str, ndim: int, dim1: int | None = None) -> None:
     if x.ndim != ndim or (dim1 is not None and x.shape[1] != dim1):
         raise ValueError(f"{name} must be {shape}, got {tuple(x.shape)}")
@@ -147,7 +182,10 @@ def sample_image(image: torch.Tensor, pix: torch.Tensor) -> tuple[torch.Tensor, 
     gx = (2.0 * pix[:, 0] + 1.0) / Ws - 1.0
     gy = (2.0 * pix[:, 1] + 1.0) / Hs - 1.0
     grid = torch.stack([gx, gy], -1)
-    sampled = F.grid_sample(image, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    if torch.compiler.is_compiling():
+        sampled = _grid_sample_opaque(image, grid)
+    else:
+        sampled = F.grid_sample(image, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
     u, v = pix[:, 0], pix[:, 1]
     inside = (u >= 0) & (u <= Ws - 1) & (v >= 0) & (v <= Hs - 1)
     return sampled, inside.unsqueeze(1)
