@@ -42,8 +42,8 @@ def _grid_sample_opaque(image: torch.Tensor, grid: torch.Tensor) -> torch.Tensor
     For ``torch.compile`` only. Inductor otherwise inlines the bilinear gathers into every
     consumer, and SSIM's 3x3 windows then re-derive each sample in 9 places (and for each of its
     statistics); as an opaque op the sampled image is computed once, by ATen's kernel. Cpu-preset
-    training step, bf16, 2-core Zen 5, interleaved in one process: 230 -> 220 and 273 -> 260 ms
-    (two runs). Its backward is ATen's own ``grid_sampler_2d_backward``, which the compiled step
+    training step, bf16, 2-core Zen 5, interleaved in one process: 204 -> 188 ms (an AVX2 Zen 3
+    saw no gain in the loss alone). Its backward is ATen's own ``grid_sampler_2d_backward``, which the compiled step
     called already.
     """
     return F.grid_sample(image, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
