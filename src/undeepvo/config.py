@@ -156,8 +156,9 @@ PRESETS: dict[str, dict] = {
         # 5.5 %, r_rel 2.3 / 2.2, all 10 turns right on both seeds).
         "loss": {"temporal_trains_depth": False},
         # channels_last (the networks' layout; the batch and the loss stay NCHW, see training/step.py):
-        # oneDNN's convolutions run NHWC natively, and contiguous (NCHW) tensors are reordered on every call. Measured on 2 cores of a Zen 4 EPYC (bf16, compiled loss, one
-        # process, steps interleaved): 0.597 -> 0.468 s a step; eager bf16 0.663 -> 0.581, fp32 0.746 -> 0.656.
+        # oneDNN's convolutions run NHWC natively, and contiguous (NCHW) tensors are reordered on every
+        # call. Measured on 2 cores of a Zen 4 EPYC (bf16, compiled loss, one process, steps interleaved):
+        # 0.597 -> 0.468 s a step; eager bf16 0.663 -> 0.581, fp32 0.746 -> 0.656.
         "train": {"batch_size": 4, "precision": "auto", "channels_last": True, "checkpoint_every": 100, "val_every": 500,
                   "image_every": 250},
     },

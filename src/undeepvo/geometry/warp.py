@@ -35,18 +35,23 @@ def full_precision(fn):
     return wrapper
 
 
+def _bilinear(image: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+    """The one sampling of the warps: ``grid_sample`` with bilinear taps, zero padding and
+    ``align_corners=False``. ``image`` ``(B, C, H_s, W_s)``, ``grid`` ``(B, H, W, 2)`` -> ``(B, C, H, W)``."""
+    return F.grid_sample(image, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+
+
 @torch.library.custom_op("undeepvo::grid_sample_bilinear", mutates_args=())
 def _grid_sample_opaque(image: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
-    """``F.grid_sample(image, grid)`` (bilinear, zero padding, ``align_corners=False``) as one opaque op.
+    """:func:`_bilinear` as one opaque op, for ``torch.compile`` only.
 
-    For ``torch.compile`` only. Inductor otherwise inlines the bilinear gathers into every
-    consumer, and SSIM's 3x3 windows then re-derive each sample in 9 places (and for each of its
-    statistics); as an opaque op the sampled image is computed once, by ATen's kernel. Cpu-preset
-    training step, bf16, 2-core Zen 5, interleaved in one process: 204 -> 188 ms (an AVX2 Zen 3
-    saw no gain in the loss alone). Its backward is ATen's own ``grid_sampler_2d_backward``, which the compiled step
-    called already.
+    Inductor otherwise inlines the bilinear gathers into every consumer, and SSIM's 3x3 windows
+    then re-derive each sample in 9 places (and for each of its statistics); as an opaque op the
+    sampled image is computed once, by ATen's kernel. Cpu-preset training step, bf16, 2-core Zen 5,
+    interleaved in one process: 204 -> 188 ms (an AVX2 Zen 3 saw no gain in the loss alone). Its
+    backward is ATen's own ``grid_sampler_2d_backward``, which the compiled step called already.
     """
-    return F.grid_sample(image, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    return _bilinear(image, grid)
 
 
 @_grid_sample_opaque.register_fake
@@ -60,7 +65,8 @@ def _grid_sample_setup(ctx, inputs, output):
 
 def _grid_sample_backward(ctx, grad):
     image, grid = ctx.saved_tensors
-    # interpolation 0 = bilinear, padding 0 = zeros, align_corners False; output_mask (image, grid)
+    # _bilinear's settings: interpolation 0 = bilinear, padding 0 = zeros, align_corners False;
+    # output_mask (image, grid)
     grad_image, grad_grid = torch.ops.aten.grid_sampler_2d_backward(
         grad, image, grid, 0, 0, False, [ctx.needs_input_grad[0], ctx.needs_input_grad[1]]
     )
@@ -182,10 +188,7 @@ def sample_image(image: torch.Tensor, pix: torch.Tensor) -> tuple[torch.Tensor, 
     gx = (2.0 * pix[:, 0] + 1.0) / Ws - 1.0
     gy = (2.0 * pix[:, 1] + 1.0) / Hs - 1.0
     grid = torch.stack([gx, gy], -1)
-    if torch.compiler.is_compiling():
-        sampled = _grid_sample_opaque(image, grid)
-    else:
-        sampled = F.grid_sample(image, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    sampled = _grid_sample_opaque(image, grid) if torch.compiler.is_compiling() else _bilinear(image, grid)
     u, v = pix[:, 0], pix[:, 1]
     inside = (u >= 0) & (u <= Ws - 1) & (v >= 0) & (v <= Hs - 1)
     return sampled, inside.unsqueeze(1)
