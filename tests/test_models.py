@@ -113,3 +113,77 @@ def test_replicate_pad_is_torch_replicate_padding_in_both_layouts():
         got = replicate_pad(x.contiguous(memory_format=layout), 2)
         assert torch.equal(got, F.pad(x, [2, 2, 2, 2], mode="replicate"))
     assert replicate_pad(x, 1)[0, 0, 0, 0] == x[0, 0, 0, 0] and replicate_pad(x, 1)[0, 0, -1, -1] == x[0, 0, -1, -1]
+
+
+def test_row_batch_norm_is_batch_norm_values_gradients_and_running_statistics():
+    """batch_norm_rows against F.batch_norm in float64 on a channels_last (B, C, H, W) tensor: the
+    output, the gradients of input, weight and bias (and gradcheck), and the running statistics it
+    updates in place. A non-channels_last input is refused with the strides named."""
+    import torch.nn.functional as F
+
+    from undeepvo.models.layers import batch_norm_rows
+
+    torch.manual_seed(0)
+    x = (3 * torch.randn(2, 4, 5, 6, dtype=torch.float64) + 1).contiguous(memory_format=torch.channels_last)
+    weight, bias = torch.randn(4, dtype=torch.float64), torch.randn(4, dtype=torch.float64)
+    stats_ref = [torch.randn(4, dtype=torch.float64), torch.rand(4, dtype=torch.float64) + 0.5]
+    stats_got = [s.clone() for s in stats_ref]
+    leaves_ref = [t.clone().requires_grad_() for t in (x, weight, bias)]
+    leaves_got = [t.clone().requires_grad_() for t in (x, weight, bias)]
+    ref = F.batch_norm(leaves_ref[0], *stats_ref, leaves_ref[1], leaves_ref[2], True, 0.1, 1e-5)
+    got = batch_norm_rows(leaves_got[0], leaves_got[1], leaves_got[2], *stats_got, 0.1, 1e-5)
+    assert got.is_contiguous(memory_format=torch.channels_last) and got.dtype == x.dtype
+    torch.testing.assert_close(got, ref, rtol=1e-12, atol=1e-12)
+    for s_got, s_ref in zip(stats_got, stats_ref):
+        torch.testing.assert_close(s_got, s_ref, rtol=1e-12, atol=1e-12)
+    upstream = torch.randn_like(ref)
+    (ref * upstream).sum().backward()
+    (got * upstream).sum().backward()
+    for l_got, l_ref in zip(leaves_got, leaves_ref):
+        torch.testing.assert_close(l_got.grad, l_ref.grad, rtol=1e-10, atol=1e-12)
+    small = [t[:1, :, :3, :2].contiguous(memory_format=torch.channels_last) if t.dim() == 4 else t
+             for t in (x, weight, bias)]
+    fresh_stats = lambda: (torch.zeros(4, dtype=torch.float64), torch.ones(4, dtype=torch.float64))  # noqa: E731
+    assert torch.autograd.gradcheck(lambda a, w, b: batch_norm_rows(a, w, b, *fresh_stats(), 0.1, 1e-5),
+                                    [t.clone().requires_grad_() for t in small])
+    with pytest.raises(ValueError, match="channels_last"):
+        batch_norm_rows(x.contiguous(), weight, bias, *stats_got, 0.1, 1e-5)
+
+
+def test_compiled_batch_norm_module_trains_like_nn_batch_norm(monkeypatch):
+    """The networks' BatchNorm2d under torch.compile (aot_eager: the traced graph, no C++ build)
+    on channels_last input with fewer than ROW_BATCH_NORM_CHANNELS channels takes the row form, and
+    gives nn.BatchNorm2d's output, gradients and buffers over three training steps; evaluation and
+    NCHW input take nn.BatchNorm2d's own path."""
+    from undeepvo.models.layers import ROW_BATCH_NORM_CHANNELS, BatchNorm2d, batch_norm_rows
+
+    torch.manual_seed(0)
+    ours, ref = BatchNorm2d(8).double(), nn.BatchNorm2d(8).double()
+    assert 8 < ROW_BATCH_NORM_CHANNELS and list(ours.state_dict()) == list(ref.state_dict())
+    with torch.no_grad():
+        ours.weight.uniform_(0.5, 1.5), ours.bias.uniform_(-1, 1)
+    ref.load_state_dict(ours.state_dict())
+    import undeepvo.models.layers as layers
+
+    calls = []
+    monkeypatch.setattr(layers, "batch_norm_rows", lambda *args: calls.append(1) or batch_norm_rows(*args))
+    compiled = torch.compile(ours, backend="aot_eager", fullgraph=True)
+    for _ in range(3):
+        x = torch.randn(2, 8, 4, 6, dtype=torch.float64).contiguous(memory_format=torch.channels_last)
+        a, b = x.clone().requires_grad_(), x.clone().requires_grad_()
+        out_ours, out_ref = compiled(a), ref(b)
+        torch.testing.assert_close(out_ours, out_ref, rtol=1e-10, atol=1e-10)
+        out_ours.square().sum().backward()
+        out_ref.square().sum().backward()
+        torch.testing.assert_close(a.grad, b.grad, rtol=1e-9, atol=1e-10)
+    assert calls, "the compiled channels_last training pass did not take the row form"
+    for got, want in zip(ours.parameters(), ref.parameters()):
+        torch.testing.assert_close(got.grad, want.grad)
+    for got, want in zip(ours.buffers(), ref.buffers()):
+        torch.testing.assert_close(got, want)
+    assert int(ours.num_batches_tracked) == 3
+    calls.clear()
+    compiled(torch.randn(2, 8, 4, 6, dtype=torch.float64))  # NCHW
+    ours.eval()
+    compiled(torch.randn(2, 8, 4, 6, dtype=torch.float64).contiguous(memory_format=torch.channels_last))
+    assert not calls

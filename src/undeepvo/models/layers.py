@@ -54,6 +54,105 @@ class Conv2d(nn.Conv2d):
         return super()._conv_forward(input, weight, bias)
 
 
+# Channel counts below this get the row form of BatchNorm2d when compiled on the CPU: a 512-bit
+# vector holds 16 float32 values, and inductor vectorises a channels_last loop over the channels.
+ROW_BATCH_NORM_CHANNELS = 16
+
+
+def _rows(t: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """``(B, C, H, W)`` -> ``(B * H, W * C)`` in ``dtype``: a view of a channels_last tensor's memory."""
+    B, C, H, W = t.shape
+    return t.permute(0, 2, 3, 1).reshape(B * H, W * C).to(dtype)
+
+
+def _tiled(per_channel: torch.Tensor, width: int) -> torch.Tensor:
+    """``(C,)`` -> ``(W * C,)``, lane ``j`` holding channel ``j mod C``. A matrix product, because
+    inductor keeps its result as a buffer; ``repeat`` would be re-derived as ``j mod C`` in every
+    element of the loops that use it, which do not vectorise then."""
+    C = per_channel.shape[0]
+    return per_channel @ torch.eye(C, dtype=per_channel.dtype, device=per_channel.device).repeat(1, width)
+
+
+class _BatchNormRows(torch.autograd.Function):
+    """Training-mode batch normalisation on ``(B * H, W * C)`` rows, with its closed-form backward:
+    it saves only the input (in its own dtype) and the ``(C,)`` mean and inverse deviation.
+    ``forward(x, weight, bias, eps)`` returns the output and the batch mean and (biased) variance."""
+
+    @staticmethod
+    def forward(ctx, x, weight, bias, eps):
+        B, C, H, W = x.shape
+        dtype = torch.promote_types(x.dtype, torch.float32)  # float32 for bf16 / fp16 activations
+        with torch.autocast(x.device.type, enabled=False):  # autocast would round the tiling products
+            rows = _rows(x, dtype)
+            var_lanes, mean_lanes = torch.var_mean(rows, dim=0, correction=0)  # (W * C,): a lane per (w, c)
+            mean = mean_lanes.view(W, C).mean(0)
+            var = (var_lanes + mean_lanes * mean_lanes).view(W, C).mean(0) - mean * mean  # total variance
+            invstd = torch.rsqrt(var + eps)
+            scale = weight.to(dtype) * invstd
+            out = rows * _tiled(scale, W) + _tiled(bias.to(dtype) - mean * scale, W)
+        ctx.save_for_backward(x, weight, mean, invstd)
+        ctx.mark_non_differentiable(mean, var)
+        # A copy, not a view of ``out``: the ELU after it works in place.
+        return out.to(x.dtype).view(B, H, W, C).permute(0, 3, 1, 2).clone(memory_format=torch.channels_last), mean, var
+
+    @staticmethod
+    def backward(ctx, grad_out, _grad_mean, _grad_var):
+        x, weight, mean, invstd = ctx.saved_tensors
+        B, C, H, W = x.shape
+        dtype, count = mean.dtype, B * H * W
+        with torch.autocast(x.device.type, enabled=False):
+            rows, grad_rows = _rows(x, dtype), _rows(grad_out, dtype)
+            normalised = (rows - _tiled(mean, W)) * _tiled(invstd, W)
+            grad_bias = grad_rows.sum(0).view(W, C).sum(0)
+            grad_weight = (grad_rows * normalised).sum(0).view(W, C).sum(0)
+            grad_rows = _tiled(weight.to(dtype) * invstd, W) * (
+                grad_rows - _tiled(grad_bias / count, W) - normalised * _tiled(grad_weight / count, W))
+        grad_x = grad_rows.to(x.dtype).view(B, H, W, C).permute(0, 3, 1, 2)
+        return grad_x, grad_weight.to(weight.dtype), grad_bias.to(weight.dtype), None
+
+
+def batch_norm_rows(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, running_mean: torch.Tensor,
+                    running_var: torch.Tensor, momentum: float, eps: float) -> torch.Tensor:
+    """Training-mode batch normalisation of a channels_last ``(B, C, H, W)`` tensor, computed on its
+    memory seen as ``(B * H, W * C)`` rows; returns ``(B, C, H, W)`` channels_last, in ``x``'s dtype.
+
+    The same function as ``F.batch_norm(x, running_mean, running_var, weight, bias, True, momentum,
+    eps)``, including the in-place update of the ``(C,)`` running statistics (``running_var`` with the
+    unbiased variance), computed in at least float32. Why: inductor vectorises channels_last loops
+    over the channels, so at 4 or 8 channels three quarters or half of each AVX-512 vector is idle,
+    in the forward and in the backward pass. On rows, every loop runs contiguously over ``W * C``
+    values. The backward is written out (:class:`_BatchNormRows`): traced through autograd instead,
+    it kept float32 copies of the rows for the backward, and the whole step did not get faster.
+    Measured on a Zen 5, cpu preset, bf16, compiled, interleaved in one process: the networks alone
+    140.9 -> 121.9 ms forward + backward, the whole step 229.1 -> 217.8 ms (medians of 80 pairs).
+    """
+    if not x.is_contiguous(memory_format=torch.channels_last):
+        raise ValueError(f"batch_norm_rows needs a channels_last tensor, got strides {x.stride()}")
+    out, mean, var = _BatchNormRows.apply(x, weight, bias, eps)
+    count = x.shape[0] * x.shape[2] * x.shape[3]
+    with torch.no_grad():
+        running_mean.mul_(1 - momentum).add_(mean.to(running_mean.dtype), alpha=momentum)
+        running_var.mul_(1 - momentum).add_((var * (count / max(count - 1, 1))).to(running_var.dtype), alpha=momentum)
+    return out
+
+
+class BatchNorm2d(nn.BatchNorm2d):
+    """``nn.BatchNorm2d`` (same parameters, buffers and state-dict keys) that trains faster when
+    compiled on the CPU with few channels: :func:`batch_norm_rows` for channels_last inputs of fewer
+    than ``ROW_BATCH_NORM_CHANNELS`` channels in training mode under ``torch.compile``. Eager,
+    evaluation (where inductor folds BatchNorm into the convolution) and every other case run
+    ``nn.BatchNorm2d`` itself."""
+
+    def forward(self, input: torch.Tensor) -> torch.Tensor:
+        if (self.training and torch.compiler.is_compiling() and input.device.type == "cpu" and input.dim() == 4
+                and input.shape[1] < ROW_BATCH_NORM_CHANNELS and self.affine and self.track_running_stats
+                and self.momentum is not None and input.is_contiguous(memory_format=torch.channels_last)):
+            self.num_batches_tracked.add_(1)
+            return batch_norm_rows(input, self.weight, self.bias, self.running_mean, self.running_var,
+                                   self.momentum, self.eps)
+        return super().forward(input)
+
+
 def conv(
     in_ch: int, out_ch: int, kernel: int, stride: int, act: type[nn.Module], norm: str = "none", padding: str = "zeros"
 ) -> nn.Sequential:
@@ -71,7 +170,7 @@ def conv(
     batch = norm == "batch"
     layers = [Conv2d(in_ch, out_ch, kernel, stride, padding=kernel // 2, bias=not batch, padding_mode=check_padding(padding))]
     if batch:
-        layers.append(nn.BatchNorm2d(out_ch))
+        layers.append(BatchNorm2d(out_ch))
     return nn.Sequential(*layers, act(inplace=True))
 
 
