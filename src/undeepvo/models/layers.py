@@ -65,12 +65,12 @@ def _rows(t: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     return t.permute(0, 2, 3, 1).reshape(B * H, W * C).to(dtype)
 
 
-def _tiled(per_channel: torch.Tensor, width: int) -> torch.Tensor:
-    """``(C,)`` -> ``(W * C,)``, lane ``j`` holding channel ``j mod C``. A matrix product, because
-    inductor keeps its result as a buffer; ``repeat`` would be re-derived as ``j mod C`` in every
-    element of the loops that use it, which do not vectorise then."""
-    C = per_channel.shape[0]
-    return per_channel @ torch.eye(C, dtype=per_channel.dtype, device=per_channel.device).repeat(1, width)
+def _tiling(channels: int, width: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """``(C, W * C)``: ``per_channel @ _tiling(...)`` tiles a ``(C,)`` vector to ``(W * C,)``, lane ``j``
+    holding channel ``j mod C``. A matrix product, because inductor keeps its result as a buffer;
+    ``repeat`` would be re-derived as ``j mod C`` in every element of the loops that use it, which
+    do not vectorise then."""
+    return torch.eye(channels, dtype=dtype, device=device).repeat(1, width)
 
 
 class _BatchNormRows(torch.autograd.Function):
@@ -89,7 +89,8 @@ class _BatchNormRows(torch.autograd.Function):
             var = (var_lanes + mean_lanes * mean_lanes).view(W, C).mean(0) - mean * mean  # total variance
             invstd = torch.rsqrt(var + eps)
             scale = weight.to(dtype) * invstd
-            out = rows * _tiled(scale, W) + _tiled(bias.to(dtype) - mean * scale, W)
+            tile = _tiling(C, W, dtype, x.device)
+            out = rows * (scale @ tile) + (bias.to(dtype) - mean * scale) @ tile
         ctx.save_for_backward(x, weight, mean, invstd)
         ctx.mark_non_differentiable(mean, var)
         # A copy, not a view of ``out``: the ELU after it works in place.
@@ -102,11 +103,12 @@ class _BatchNormRows(torch.autograd.Function):
         dtype, count = mean.dtype, B * H * W
         with torch.autocast(x.device.type, enabled=False):
             rows, grad_rows = _rows(x, dtype), _rows(grad_out, dtype)
-            normalised = (rows - _tiled(mean, W)) * _tiled(invstd, W)
+            tile = _tiling(C, W, dtype, x.device)
+            normalised = (rows - mean @ tile) * (invstd @ tile)
             grad_bias = grad_rows.sum(0).view(W, C).sum(0)
             grad_weight = (grad_rows * normalised).sum(0).view(W, C).sum(0)
-            grad_rows = _tiled(weight.to(dtype) * invstd, W) * (
-                grad_rows - _tiled(grad_bias / count, W) - normalised * _tiled(grad_weight / count, W))
+            grad_rows = ((weight.to(dtype) * invstd) @ tile) * (
+                grad_rows - (grad_bias / count) @ tile - normalised * ((grad_weight / count) @ tile))
         grad_x = grad_rows.to(x.dtype).view(B, H, W, C).permute(0, 3, 1, 2)
         return grad_x, grad_weight.to(weight.dtype), grad_bias.to(weight.dtype), None
 
