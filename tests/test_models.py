@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 from undeepvo.config import complete_config, resolve_config
 from undeepvo.models import build_models
@@ -104,7 +105,6 @@ def test_pose_head_activation_comes_from_the_config_and_old_configs_keep_relu():
 
 
 def test_replicate_pad_is_torch_replicate_padding_in_both_layouts():
-    import torch.nn.functional as F
 
     from undeepvo.models.layers import replicate_pad
 
@@ -119,7 +119,6 @@ def test_row_batch_norm_is_batch_norm_values_gradients_and_running_statistics():
     """batch_norm_rows against F.batch_norm in float64 on a channels_last (B, C, H, W) tensor: the
     output, the gradients of input, weight and bias (and gradcheck), and the running statistics it
     updates in place. A non-channels_last input is refused with the strides named."""
-    import torch.nn.functional as F
 
     from undeepvo.models.layers import batch_norm_rows
 
@@ -187,3 +186,45 @@ def test_compiled_batch_norm_module_trains_like_nn_batch_norm(monkeypatch):
     ours.eval()
     compiled(torch.randn(2, 8, 4, 6, dtype=torch.float64).contiguous(memory_format=torch.channels_last))
     assert not calls
+
+
+@pytest.mark.parametrize("mode", ["nearest", "bilinear"])
+def test_compiled_upsample_is_interpolate_values_gradients_and_layout(mode, monkeypatch):
+    """layers.upsample under torch.compile (aot_eager, fullgraph) takes the stacked-slice form for
+    an exact doubling and gives F.interpolate's values and gradients in float64, in both memory
+    layouts, keeping channels_last; other sizes and eager take F.interpolate itself."""
+    import undeepvo.models.layers as layers
+
+    def reference(t, size):
+        extra = {} if mode == "nearest" else {"align_corners": False}
+        return F.interpolate(t, size=size, mode=mode, **extra)
+
+    calls = []
+    doubled = layers._doubled
+    monkeypatch.setattr(layers, "_doubled", lambda *args: calls.append(1) or doubled(*args))
+    torch.manual_seed(0)
+    for channels, channels_last in ((1, False), (4, False), (4, True)):
+        x = torch.randn(2, channels, 5, 7, dtype=torch.float64)
+        if channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        for size in ((10, 14), (9, 13)):
+            torch._dynamo.reset()
+            compiled = torch.compile(lambda t: layers.upsample(t, size, mode), backend="aot_eager", fullgraph=True)
+            calls.clear()
+            a, b = x.clone().requires_grad_(), x.clone().requires_grad_()
+            got, want = compiled(a), reference(b, size)
+            assert bool(calls) == (size == (10, 14)), (size, len(calls))
+            torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+            if channels_last and size == (10, 14):
+                assert got.is_contiguous(memory_format=torch.channels_last), got.stride()
+            weights = torch.randn_like(want)
+            (got * weights).sum().backward()
+            (want * weights).sum().backward()
+            torch.testing.assert_close(a.grad, b.grad, rtol=1e-12, atol=1e-12)
+    calls.clear()
+    torch.testing.assert_close(layers.upsample(x, (10, 14), mode), reference(x, (10, 14)), rtol=0, atol=0)
+    assert not calls  # eager: F.interpolate itself
+    torch.autograd.gradcheck(lambda t: doubled(doubled(t, 2, mode == "bilinear"), 3, mode == "bilinear"),
+                             (torch.randn(1, 2, 3, 4, dtype=torch.float64, requires_grad=True),))
+    with pytest.raises(ValueError, match="mode must be"):
+        layers.upsample(x, (10, 14), "bicubic")

@@ -22,10 +22,9 @@ import math
 
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 
 from undeepvo.config import DEFAULT_CONFIG, DEFAULT_SIZE
-from undeepvo.models.layers import Conv2d, check_input, conv, normalize_images, scaled_channels
+from undeepvo.models.layers import Conv2d, check_input, conv, normalize_images, scaled_channels, upsample
 
 _MODEL = DEFAULT_CONFIG["model"]
 
@@ -99,10 +98,10 @@ class DepthNet(nn.Module):
         for level, (upconv, iconv) in enumerate(zip(self.upconvs, self.iconvs)):
             scale = len(self.upconvs) - 1 - level
             target = skips[scale]
-            x = upconv(F.interpolate(x, size=target.shape[-2:], mode="nearest"))
+            x = upconv(upsample(x, target.shape[-2:], "nearest"))
             parts = [x] if scale == 0 else [x, target]
             if previous_logits is not None:
-                parts.append(F.interpolate(previous_logits, size=target.shape[-2:], mode="bilinear", align_corners=False))
+                parts.append(upsample(previous_logits, target.shape[-2:], "bilinear"))
             x = iconv(torch.cat(parts, 1))
             if str(scale) in self.heads:
                 previous_logits = self.heads[str(scale)](x)

@@ -37,6 +37,50 @@ def replicate_pad(x: torch.Tensor, pad_h: int, pad_w: int | None = None) -> torc
     return torch.cat([left, x, right], 3)
 
 
+def _doubled(x: torch.Tensor, dim: int, stencil: bool) -> torch.Tensor:
+    """``x`` with dimension ``dim`` (2 or 3 of ``(B, C, H, W)``) twice as long: each value repeated
+    (``stencil=False``, nearest), or align_corners=False linear interpolation (``stencil=True``):
+    output ``2 i`` is ``0.25 x[i - 1] + 0.75 x[i]`` and ``2 i + 1`` is ``0.75 x[i] + 0.25 x[i + 1]``,
+    the edges clamped. Each new pair of values is stacked next to its source along a new axis, so
+    the layout of the other dimensions (channels_last or not) is kept."""
+    if stencil:
+        n = x.shape[dim]
+        padded = torch.cat([x.narrow(dim, 0, 1), x, x.narrow(dim, n - 1, 1)], dim)
+        before, after = padded.narrow(dim, 0, n), padded.narrow(dim, 2, n)
+        pair = (0.25 * before + 0.75 * x, 0.75 * x + 0.25 * after)
+    else:
+        pair = (x, x)
+    if x.is_contiguous(memory_format=torch.channels_last) and x.shape[1] > 1:
+        # Stack in (B, H, W, C) order: the new axis goes after the spatial dimension, before C.
+        nhwc = [t.permute(0, 2, 3, 1) for t in pair]
+        return torch.stack(nhwc, dim).flatten(dim - 1, dim).permute(0, 3, 1, 2)
+    return torch.stack(pair, dim + 1).flatten(dim, dim + 1)
+
+
+def upsample(x: torch.Tensor, size: tuple[int, int], mode: str) -> torch.Tensor:
+    """``(B, C, h, w)`` -> ``(B, C, H, W)``: ``F.interpolate(x, size, mode=mode)`` for ``mode`` in
+    ``("nearest", "bilinear")`` (bilinear with ``align_corners=False``).
+
+    Under ``torch.compile``, an exact doubling (``(H, W) == (2 h, 2 w)``) is written as stacked
+    slices (:func:`_doubled`): the same values, to float rounding. Why: inductor lowers
+    ``F.interpolate`` to an index gather whose backward is a scatter-add (``index_put`` with
+    accumulation), and the stacked form's backward is a plain sum. Measured on a Zen 5, cpu preset,
+    bf16, compiled, interleaved in one process: the networks alone 152.8 -> 136.8 ms forward +
+    backward, the whole step 214.8 -> 193.6 ms (medians of 30 and 60 pairs). Eager keeps
+    ``F.interpolate``, one ATen kernel each way: the stacked form made the eager networks 1.12x
+    slower (201.2 -> 226.2 ms, 20 pairs).
+    """
+    if mode not in ("nearest", "bilinear"):
+        raise ValueError(f"mode must be 'nearest' or 'bilinear', got {mode!r}")
+    h, w = x.shape[-2:]
+    if torch.compiler.is_compiling() and tuple(size) == (2 * h, 2 * w):
+        stencil = mode == "bilinear"
+        return _doubled(_doubled(x, 2, stencil), 3, stencil)
+    if mode == "nearest":
+        return F.interpolate(x, size=size, mode="nearest")
+    return F.interpolate(x, size=size, mode="bilinear", align_corners=False)
+
+
 class Conv2d(nn.Conv2d):
     """``nn.Conv2d`` (same parameters and state-dict keys) whose replicate padding compiles.
 
