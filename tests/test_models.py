@@ -105,7 +105,6 @@ def test_pose_head_activation_comes_from_the_config_and_old_configs_keep_relu():
 
 
 def test_replicate_pad_is_torch_replicate_padding_in_both_layouts():
-
     from undeepvo.models.layers import replicate_pad
 
     x = torch.arange(2 * 3 * 4 * 5, dtype=torch.float64).reshape(2, 3, 4, 5)
@@ -119,7 +118,6 @@ def test_row_batch_norm_is_batch_norm_values_gradients_and_running_statistics():
     """batch_norm_rows against F.batch_norm in float64 on a channels_last (B, C, H, W) tensor: the
     output, the gradients of input, weight and bias (and gradcheck), and the running statistics it
     updates in place. A non-channels_last input is refused with the strides named."""
-
     from undeepvo.models.layers import batch_norm_rows
 
     torch.manual_seed(0)
