@@ -190,7 +190,8 @@ def test_compiled_batch_norm_module_trains_like_nn_batch_norm(monkeypatch):
 def test_compiled_upsample_is_interpolate_values_gradients_and_layout(mode, monkeypatch):
     """layers.upsample under torch.compile (aot_eager, fullgraph) takes the stacked-slice form for
     an exact doubling and gives F.interpolate's values and gradients in float64, in both memory
-    layouts, keeping channels_last; other sizes and eager take F.interpolate itself."""
+    layouts, keeping channels_last; other sizes, eager, and inputs no backward goes through (export,
+    compiled inference) take F.interpolate itself."""
     import undeepvo.models.layers as layers
 
     def reference(t, size):
@@ -219,6 +220,11 @@ def test_compiled_upsample_is_interpolate_values_gradients_and_layout(mode, monk
             (got * weights).sum().backward()
             (want * weights).sum().backward()
             torch.testing.assert_close(a.grad, b.grad, rtol=1e-12, atol=1e-12)
+            calls.clear()
+            torch.testing.assert_close(compiled(x), want.detach(), rtol=1e-12, atol=1e-12)  # no gradient
+            with torch.no_grad():
+                compiled(a)
+            assert not calls
     calls.clear()
     torch.testing.assert_close(layers.upsample(x, (10, 14), mode), reference(x, (10, 14)), rtol=0, atol=0)
     assert not calls  # eager: F.interpolate itself

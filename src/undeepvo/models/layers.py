@@ -61,19 +61,21 @@ def upsample(x: torch.Tensor, size: tuple[int, int], mode: str) -> torch.Tensor:
     """``(B, C, h, w)`` -> ``(B, C, H, W)``: ``F.interpolate(x, size, mode=mode)`` for ``mode`` in
     ``("nearest", "bilinear")`` (bilinear with ``align_corners=False``).
 
-    Under ``torch.compile``, an exact doubling (``(H, W) == (2 h, 2 w)``) is written as stacked
-    slices (:func:`_doubled`): the same values, to float rounding. Why: inductor lowers
+    Under ``torch.compile``, an exact doubling (``(H, W) == (2 h, 2 w)``) of a tensor that a backward
+    pass will go through is written as stacked slices (:func:`_doubled`): the same values, to float
+    rounding. Why: inductor lowers
     ``F.interpolate`` to an index gather whose backward is a scatter-add (``index_put`` with
     accumulation), and the stacked form's backward is a plain sum. Measured on a Zen 5, cpu preset,
     bf16, compiled, interleaved in one process: the networks alone 152.8 -> 136.8 ms forward +
     backward, the whole step 214.8 -> 193.6 ms (medians of 30 and 60 pairs). Eager keeps
     ``F.interpolate``, one ATen kernel each way: the stacked form made the eager networks 1.12x
-    slower (201.2 -> 226.2 ms, 20 pairs).
+    slower (201.2 -> 226.2 ms, 20 pairs). So do compiled inference and export (no gradient: the
+    forward alone was not measured faster), whose graphs stay as they were.
     """
     if mode not in ("nearest", "bilinear"):
         raise ValueError(f"mode must be 'nearest' or 'bilinear', got {mode!r}")
     h, w = x.shape[-2:]
-    if torch.compiler.is_compiling() and tuple(size) == (2 * h, 2 * w):
+    if torch.compiler.is_compiling() and torch.is_grad_enabled() and x.requires_grad and tuple(size) == (2 * h, 2 * w):
         stencil = mode == "bilinear"
         return _doubled(_doubled(x, 2, stencil), 3, stencil)
     if mode == "nearest":
