@@ -45,7 +45,7 @@ def _doubled(x: torch.Tensor, dim: int, stencil: bool) -> torch.Tensor:
     the layout of the other dimensions (channels_last or not) is kept."""
     if stencil:
         n = x.shape[dim]
-        padded = torch.cat([x.narrow(dim, 0, 1), x, x.narrow(dim, n - 1, 1)], dim)
+        padded = replicate_pad(x, 1, 0) if dim == 2 else replicate_pad(x, 0, 1)  # the clamped edges
         before, after = padded.narrow(dim, 0, n), padded.narrow(dim, 2, n)
         pair = (0.25 * before + 0.75 * x, 0.75 * x + 0.25 * after)
     else:
@@ -78,9 +78,7 @@ def upsample(x: torch.Tensor, size: tuple[int, int], mode: str) -> torch.Tensor:
     if torch.compiler.is_compiling() and torch.is_grad_enabled() and x.requires_grad and tuple(size) == (2 * h, 2 * w):
         stencil = mode == "bilinear"
         return _doubled(_doubled(x, 2, stencil), 3, stencil)
-    if mode == "nearest":
-        return F.interpolate(x, size=size, mode="nearest")
-    return F.interpolate(x, size=size, mode="bilinear", align_corners=False)
+    return F.interpolate(x, size=size, mode=mode, align_corners=None if mode == "nearest" else False)
 
 
 class Conv2d(nn.Conv2d):
