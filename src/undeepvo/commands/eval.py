@@ -58,8 +58,8 @@ def add_parser(subparsers) -> None:
     source.add_argument("--checkpoint", help="compute predictions from this checkpoint instead of reading --pred")
     depth.add_argument("--images", help="with --checkpoint: the images to predict from (default: image_N beside "
                        "a KITTI depth_N folder given as --gt)")
-    depth.add_argument("--calib", help="with --checkpoint: KITTI calib.txt for the intrinsics (default: the "
-                       "sequence's calib.txt beside --gt)")
+    depth.add_argument("--calib", help="with --checkpoint: KITTI calib.txt (row P2) or a raw drive's "
+                       "calib_cam_to_cam.txt (row P_rect_02) for the intrinsics (default: the sequence's calib.txt beside --gt)")
     depth.add_argument("--median-scaling", action="store_true",
                        help="scale each prediction by median(gt)/median(pred) (off: depth is metric)")
     depth.add_argument("--crop", choices=("garg", "eigen", "none"), default=None,
@@ -89,6 +89,20 @@ def add_parser(subparsers) -> None:
                         "or exact (camera z at the rounded pixel); see undeepvo.evaluation.velodyne")
     export.add_argument("--annotated", metavar="DIR", help="where data_depth_annotated is (default: inside --data)")
     export.set_defaults(func=run_export_gt)
+
+    poses = targets.add_parser(
+        "export-poses", help="write a KITTI raw drive's ground-truth trajectory (from its oxts GPS/IMU)",
+        description="Convert a raw drive's oxts files into the trajectory of a rectified camera with the devkit's "
+        "chain (Mercator IMU poses, calib_imu_to_velo, calib_velo_to_cam, R_rect_00, P_rect_0N), in the KITTI "
+        "odometry format: one 3x4 row a frame, the first the identity (x right, y down, z forward). Then: "
+        "undeepvo eval odom --gt FILE --est ...",
+    )
+    poses.add_argument("--data", required=True, metavar="RAW_ROOT", help="the KITTI raw root (holds the DATE folders)")
+    poses.add_argument("--drive", required=True, help="DATE_drive_NNNN_sync or DATE/DATE_drive_NNNN_sync")
+    poses.add_argument("--out", required=True, metavar="FILE", help="the pose file to write, e.g. 0001.txt")
+    poses.add_argument("--camera", type=int, choices=(0, 1, 2, 3), default=2,
+                       help="the rectified camera whose trajectory it is (default 2, the left colour camera)")
+    poses.set_defaults(func=run_export_poses)
 
 
 def _check_paths(inputs: dict, json=None, html=None, plots=None) -> None:
@@ -258,4 +272,19 @@ def run_export_gt(args) -> int:
     source = f"velodyne, {summary['convention']} convention" if summary["source"] == "velodyne" else "annotated"
     print(f"wrote {summary['frames']} depth maps ({source}, {summary['valid_pixels']} valid pixels) of "
           f"{summary['split_file']} to {summary['out']}")
+    return 0
+
+
+def run_export_poses(args) -> int:
+    from undeepvo.data.oxts import export_drive_ground_truth
+    from undeepvo.evaluation.odometry import trajectory_distances
+    from undeepvo.evaluation.turns import headings_deg
+    from undeepvo.utils.paths import check_output_file, written_poses
+
+    # An earlier export is replaced; KITTI's own pose files (another number format) never are.
+    check_output_file(args.out, "--out", inputs={"--data": args.data}, ours=written_poses,
+                      what="a pose file written by undeepvo")
+    poses = export_drive_ground_truth(args.data, args.drive, args.out, cam=args.camera)
+    print(f"wrote {len(poses)} poses of camera {args.camera} ({trajectory_distances(poses)[-1]:.1f} m, heading "
+          f"change {headings_deg(poses)[-1]:+.1f} deg, + = right) to {args.out}")
     return 0

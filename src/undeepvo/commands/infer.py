@@ -1,9 +1,12 @@
 """``undeepvo infer``: monocular odometry and metric depth on a sequence, written to a folder.
 
 Input is a KITTI sequence folder (``sequences/NN``: ``image_<camera>/``, ``calib.txt``,
-``times.txt``), any folder of images, or a video file (needs ``pip install "undeepvo[video]"``).
-Intrinsics are required (depth and translation are rescaled for the camera's focal length):
-``--intrinsics`` or ``--calib``, or the sequence's own ``calib.txt``.
+``times.txt``), a KITTI raw drive (``RAW_ROOT/DATE/DATE_drive_NNNN_sync``, or its ``image_0<camera>``
+or ``image_0<camera>/data`` folder: ``P_rect_0<camera>`` of ``DATE/calib_cam_to_cam.txt``,
+``image_0<camera>/timestamps.txt``), any folder of images, or a video file (needs
+``pip install "undeepvo[video]"``). Intrinsics are required (depth and translation are rescaled for
+the camera's focal length): ``--intrinsics`` or ``--calib``, or the sequence's or drive's own calib.
+Grayscale frames are accepted (the channel is repeated to RGB; a note says so once).
 
 ``poses.txt`` is in KITTI's convention. When a KITTI calib is known, it holds cam0's poses
 (``T_w_cam0 = T_cam0_cam2 T_w_cam2 T_cam2_cam0``), like ``poses/NN.txt``, so
@@ -26,17 +29,22 @@ from undeepvo.utils.precision import PRECISIONS
 def add_parser(subparsers) -> None:
     parser = subparsers.add_parser(
         "infer",
-        help="monocular VO and depth on a KITTI sequence, image folder or video",
+        help="monocular VO and depth on a KITTI sequence, KITTI raw drive, image folder or video",
         description=(
             "Monocular odometry and metric depth with a trained checkpoint. Input: a KITTI sequence folder "
-            "(sequences/NN: image_<camera>/, calib.txt, times.txt), a folder of images, or a video file "
+            "(sequences/NN: image_<camera>/, calib.txt, times.txt), a KITTI raw drive (RAW_ROOT/DATE/"
+            "DATE_drive_NNNN_sync, or its image_0<camera> or image_0<camera>/data folder: row P_rect_0<camera> of "
+            "DATE/calib_cam_to_cam.txt, image_0<camera>/timestamps.txt), a folder of images, or a video file "
             "(needs: pip install \"undeepvo[video]\"). Intrinsics are required, since depth and translation are "
-            "rescaled for the camera's focal length: --intrinsics, --calib, or the sequence's calib.txt. "
+            "rescaled for the camera's focal length: --intrinsics, --calib, or the sequence's or drive's calib. "
+            "Grayscale images are accepted (the channel is repeated to RGB). "
             "With a KITTI calib, poses.txt holds cam0's trajectory like poses/NN.txt (undeepvo eval odom "
             "--gt poses/NN.txt --est OUT/poses.txt); otherwise the input camera's. infer.json says which."
         ),
     )
-    parser.add_argument("source", metavar="SEQUENCE_FOLDER_OR_VIDEO", help="KITTI sequence folder (sequences/NN), folder of images, or video file")
+    parser.add_argument("source", metavar="SEQUENCE_FOLDER_OR_VIDEO",
+                        help="KITTI sequence folder (sequences/NN), KITTI raw drive folder (or its image_0N folder), "
+                        "folder of images, or video file")
     parser.add_argument("--checkpoint", required=True,
                         help="checkpoint written by undeepvo train (RUN/checkpoints/last.pt), or a folder written by "
                         "`undeepvo export --fast`: its int8 networks under ONNX Runtime, the fast CPU path")
@@ -44,9 +52,13 @@ def add_parser(subparsers) -> None:
                         help="output folder: poses.txt, poses_tum.txt, depth/, depth_png/, trajectory.png, infer.json; "
                         "new, empty, or an earlier infer output, which is replaced only once the new result is complete")
     intrinsics = parser.add_mutually_exclusive_group()
-    intrinsics.add_argument("--intrinsics", metavar="FX,FY,CX,CY", help="pinhole intrinsics in pixels at the images' own size")
-    intrinsics.add_argument("--calib", metavar="FILE", help="KITTI calib.txt (row P<camera>); default: the sequence's calib.txt")
-    parser.add_argument("--camera", type=int, default=2, choices=(0, 1, 2, 3), help="KITTI camera: image_N folder and P_N row (default 2, left colour)")
+    intrinsics.add_argument("--intrinsics", metavar="FX,FY,CX,CY",
+                            help="pinhole intrinsics in pixels at the images' own size (overrides a sequence's or drive's calib)")
+    intrinsics.add_argument("--calib", metavar="FILE",
+                            help="KITTI calib.txt (row P<camera>) or raw calib_cam_to_cam.txt (row P_rect_0<camera>); "
+                            "default: the sequence's calib.txt or the raw drive's DATE/calib_cam_to_cam.txt")
+    parser.add_argument("--camera", type=int, default=2, choices=(0, 1, 2, 3),
+                        help="KITTI camera: image_N (raw: image_0N) folder and P_N (raw: P_rect_0N) row (default 2, left colour)")
     parser.add_argument("--batch", type=int, default=8, help="frames per network call (default 8)")
     parser.add_argument("--device", choices=("cpu", "cuda"), help="default: cuda when available")
     parser.add_argument("--precision", choices=PRECISIONS, default="fp32", help="network arithmetic (default fp32; fp16 needs a CUDA GPU)")
@@ -78,6 +90,8 @@ def run(args) -> int:
         video=args.video, refine=args.refine,
     )
     rate = summary["frames_per_s"]
+    for note in summary["notes"]:
+        print(f"note: {note}")
     print(
         f"{summary['frames']} frames, path {summary['path_length_m']:.2f} m, "
         f"{rate:.1f} frames/s on {summary['device']} (networks {summary['network_frames_per_s']:.1f} frames/s), "

@@ -38,6 +38,7 @@ from undeepvo.errors import DataError, where
 RAW_CAMERAS = (0, 1, 2, 3)
 SPLIT_PARTS = ("train", "val", "test")
 FRAME_DIGITS = 10  # raw frame files are 0000000000.png / .bin
+VELODYNE_POINT_BYTES = 16  # float32 x, y, z, reflectance
 
 
 # ---------------------------------------------------------------------------------------------
@@ -250,10 +251,12 @@ def read_velodyne_bin(path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: velodyne scan not found")
-    raw = np.fromfile(path, dtype=np.float32)
-    if raw.size % 4:
-        raise DataError(f"{path}: {path.stat().st_size} bytes is not a whole number of (x, y, z, r) float32 points")
-    return raw.reshape(-1, 4)
+    # Check the byte count, not the float count: np.fromfile drops a partial float at the end.
+    size = path.stat().st_size
+    if size % VELODYNE_POINT_BYTES:
+        raise DataError(f"{path}: {size} bytes is not a multiple of {VELODYNE_POINT_BYTES} (one point is 4 float32: "
+                        "x, y, z, reflectance); the scan is truncated or not a KITTI velodyne .bin")
+    return np.fromfile(path, dtype=np.float32).reshape(-1, 4)
 
 
 def write_velodyne_bin(path, points: np.ndarray) -> None:
@@ -277,12 +280,16 @@ def frame_name(frame: int) -> str:
 # ---------------------------------------------------------------------------------------------
 
 
+_UNREAD = object()  # RawDrive.poses before the oxts were read
+
+
 class RawDrive(KittiSequence):
     """One drive ``root/DATE/DATE_drive_NNNN_sync`` with the interface of :class:`KittiSequence`.
 
     The dataset, validation and inference read it exactly like an odometry sequence: rectified
     stereo images (``image_0i/data``), ``calib`` (a :class:`KittiCalib` of the ``P_rect_0i``),
-    ``times``. Raw drives carry no poses (their oxts GPS/IMU is not read), so ``poses`` is None.
+    ``times``, and ``poses`` (``T_w_cam0``, as in an odometry pose file) from the drive's oxts
+    GPS/IMU (:mod:`undeepvo.data.oxts`), read when first used; None for a drive without ``oxts/``.
 
     Args:
         root: the raw root (holds the DATE folders).
@@ -325,7 +332,7 @@ class RawDrive(KittiSequence):
             if len(ns) < len(self.left_files):
                 raise DataError(f"{stamps}: {len(ns)} timestamps for {len(self.left_files)} frames")
             self.times = (ns[: len(self.left_files)] - ns[0]) / 1e9
-        self.poses = None
+        self._poses = _UNREAD
         self.depth_dir = Path(depth_dir) if depth_dir is not None else (
             self.path / "proj_depth" / "groundtruth" / f"image_0{self.left_cam}")
         self.velodyne_dir = self.path / "velodyne_points" / "data"
@@ -334,6 +341,22 @@ class RawDrive(KittiSequence):
 
     def _image_dir(self, cam: int) -> Path:
         return self.path / f"image_0{cam}" / "data"
+
+    @property
+    def poses(self) -> np.ndarray | None:
+        """``(N, 4, 4)`` GT ``T_w_cam0`` from the oxts (None without an ``oxts/`` folder), read once.
+
+        Raises:
+            DataError: the oxts or the calibration files are malformed (named with the line).
+        """
+        if self._poses is _UNREAD:
+            self._poses = None
+            if (self.path / "oxts").is_dir():
+                from undeepvo.data.oxts import drive_ground_truth  # oxts builds on this module
+
+                T = self.T_cam0_left
+                self._poses = T @ drive_ground_truth(self.root, self.name, self.left_cam) @ np.linalg.inv(T)
+        return self._poses
 
     def position(self, frame: int) -> int:
         """Index into :attr:`left_files` of raw frame number ``frame``."""
@@ -472,3 +495,45 @@ def split_sequences(root, split, part: str = "train", cameras=(2, 3)) -> list[Ki
         seq.pair_starts = np.array(sorted(starts), dtype=np.int64)
         sequences.append(seq)
     return sequences
+
+
+# ---------------------------------------------------------------------------------------------
+# Drives of a raw root
+# ---------------------------------------------------------------------------------------------
+
+
+def is_raw_root(root) -> bool:
+    """Whether ``root`` is a KITTI raw root: no ``sequences/``, and a DATE folder with a ``calib_cam_to_cam.txt``."""
+    root = Path(root)
+    return not (root / "sequences").is_dir() and any(root.glob("*/calib_cam_to_cam.txt"))
+
+
+def find_drives(root, cameras=(2, 3)) -> list[str]:
+    """Every drive ``DATE/DATE_drive_NNNN_sync`` under a raw root that has both ``cameras``' images, sorted."""
+    root = Path(root)
+    drives = []
+    for date_dir in sorted(p.parent for p in root.glob("*/calib_cam_to_cam.txt")):
+        for drive in sorted(p for p in date_dir.iterdir() if p.is_dir()):
+            if all((drive / f"image_0{cam}" / "data").is_dir() for cam in cameras):
+                drives.append(f"{date_dir.name}/{drive.name}")
+    return drives
+
+
+def drive_name(drive: str) -> str:
+    """``"DATE_drive_NNNN_sync"`` or ``"DATE/DATE_drive_NNNN_sync"`` -> ``"DATE/DATE_drive_NNNN_sync"``
+    (the DATE is the name's first 10 characters, e.g. ``2011_09_26``)."""
+    name = str(drive).strip().strip("/")
+    return name if "/" in name else f"{name[:10]}/{name}"
+
+
+def open_drives(root, drives=None, cameras=(2, 3)) -> list[RawDrive]:
+    """The drives to train on: ``drives`` (names, see :func:`drive_name`), or every drive of :func:`find_drives`.
+
+    Raises:
+        DataError: a named drive is missing, or ``root`` holds no drive with both cameras.
+    """
+    names = [drive_name(d) for d in drives] if drives else find_drives(root, cameras)
+    if not names:
+        raise DataError(f"{root}: no raw drive with image_0{cameras[0]}/data and image_0{cameras[1]}/data "
+                        "(expected DATE/DATE_drive_NNNN_sync/ folders beside DATE/calib_cam_to_cam.txt)")
+    return [RawDrive(root, name, cameras=cameras) for name in names]

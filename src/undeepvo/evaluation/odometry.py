@@ -333,6 +333,40 @@ def ate(gt: np.ndarray, est: np.ndarray, align: str = "sim3") -> dict:
     return {**_position_error_summary(err, align), "scale": float(scale)}
 
 
+def end_point_errors(gt: np.ndarray, est: np.ndarray) -> dict:
+    """Where a whole trajectory ends against the truth, with no alignment: what a short drive shows.
+
+    Both are taken relative to their first pose (``inv(T_0) @ T_k``), so they start together.
+
+    Args:
+        gt, est: ``(N, 4, 4)`` ``T_w_cam`` (x right, y down, z forward).
+
+    Returns:
+        ``path_length_m`` (GT), ``endpoint_m`` (distance between the last positions),
+        ``endpoint_pct`` (of the GT path length), ``heading_change_deg`` (GT, + = right),
+        ``yaw_error_deg`` (the estimate's heading change minus the GT's, + = it turned too far
+        right; see :func:`~undeepvo.evaluation.turns.headings_deg`), ``est_path_length_m`` and
+        ``sim3_scale`` (Umeyama's scale of the estimated positions onto GT: 1 for metric scale).
+    """
+    from undeepvo.evaluation.turns import headings_deg
+
+    gt, est = _check_pair(gt, est)
+    gt, est = np.linalg.inv(gt[0]) @ gt, np.linalg.inv(est[0]) @ est
+    length = float(trajectory_distances(gt)[-1])
+    endpoint = float(np.linalg.norm(est[-1, :3, 3] - gt[-1, :3, 3]))
+    turn_gt, turn_est = headings_deg(gt)[-1], headings_deg(est)[-1]
+    _, _, scale = umeyama_alignment(est[:, :3, 3], gt[:, :3, 3], with_scale=True)
+    return {
+        "path_length_m": length,
+        "est_path_length_m": float(trajectory_distances(est)[-1]),
+        "endpoint_m": endpoint,
+        "endpoint_pct": 100.0 * endpoint / length if length > 0 else float("nan"),
+        "heading_change_deg": float(turn_gt),
+        "yaw_error_deg": float(turn_est - turn_gt),
+        "sim3_scale": float(scale),
+    }
+
+
 def _position_error_summary(err: np.ndarray, align: str) -> dict:
     """RMSE, mean, median and max of per-frame position errors ``(N,)`` in metres."""
     return {

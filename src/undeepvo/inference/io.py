@@ -4,9 +4,19 @@ Sources (:func:`open_source`):
 
 * a KITTI odometry sequence folder (``sequences/NN``): images from ``image_<camera>/``,
   intrinsics and extrinsics from ``calib.txt``, timestamps from ``times.txt``;
+* a KITTI raw drive (``RAW_ROOT/DATE/DATE_drive_NNNN_sync``, its ``image_0<camera>/`` or
+  ``image_0<camera>/data/``; see :mod:`undeepvo.data.kitti_raw`): images from ``image_0<camera>/data/``,
+  intrinsics and extrinsics from row ``P_rect_0<camera>`` of ``DATE/calib_cam_to_cam.txt`` (two levels
+  above ``image_0<camera>``), timestamps from ``image_0<camera>/timestamps.txt`` (seconds from the first frame);
 * any folder of images (``.png``/``.jpg``, sorted by name; a ``times.txt`` beside them is used);
 * a video file (H.264 MP4 and whatever else ffmpeg decodes), read with ``imageio`` and the
   ffmpeg binary of ``imageio-ffmpeg`` (the optional ``[video]`` extra: ``pip install "undeepvo[video]"``).
+
+Grayscale frames (odometry's ``image_0``/``image_1``, raw ``image_00``/``image_01``) are accepted: the
+channel is repeated to RGB as they are read, and the source says so once (:attr:`ImageSource.notes`),
+since the networks were trained on colour. Frames of one source must share one size
+(:func:`check_same_size`); an unreadable or truncated image is a :class:`~undeepvo.errors.DataError`
+naming the file.
 
 Trajectory files: KITTI (12 numbers a line, via :func:`undeepvo.data.kitti.write_poses`) and
 TUM (``t tx ty tz qx qy qz qw``, the format of the TUM RGB-D benchmark and of ``evo``).
@@ -14,20 +24,24 @@ TUM (``t tx ty tz qx qy qz qw``, the format of the TUM RGB-D benchmark and of ``
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
 import numpy as np
+from PIL import Image
 
 from undeepvo.data.kitti import (
     IMAGE_SUFFIXES,
+    KittiCalib,
     image_size,
     list_images,
     read_calib,
     read_image,
     read_times,
 )
+from undeepvo.data.kitti_raw import read_raw_calib, read_raw_timestamps_ns
 from undeepvo.errors import ConfigError, DataError, where
 from undeepvo.geometry.camera import Camera
 from undeepvo.geometry.pose import quaternion_to_rotation, rotation_to_quaternion
@@ -39,6 +53,11 @@ VIDEO_HINT = 'pip install "undeepvo[video]" (imageio and imageio-ffmpeg, which s
 # up front (a .txt or a checkpoint given by mistake would otherwise fail inside the decoder).
 VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".avi", ".mkv", ".webm", ".mpg", ".mpeg", ".ts", ".mts", ".m2ts",
                   ".3gp", ".flv", ".wmv", ".ogv", ".gif", ".h264", ".264", ".hevc", ".h265")
+RAW_CAMERA_DIR = re.compile(r"image_0([0-3])")  # a raw drive's camera folder; odometry's are image_[0-3]
+RAW_CALIB_NAME = "calib_cam_to_cam.txt"
+GRAY_MODES = ("1", "L", "LA", "I", "I;16", "I;16L", "I;16B", "F")  # PIL modes with one colour channel
+GRAYSCALE_NOTE = ("grayscale images: the channel is repeated to RGB; the network was trained on colour images, "
+                  "so expect poorer depth and poses than on colour")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -77,16 +96,28 @@ def check_same_size(files: list[Path]) -> tuple[int, int]:
     return width, height
 
 
+def is_grayscale(path) -> bool:
+    """Whether the image file ``path`` has one colour channel (read from its header only)."""
+    path = Path(path)
+    try:
+        with Image.open(path) as im:
+            return im.mode in GRAY_MODES
+    except (OSError, SyntaxError, ValueError) as exc:
+        raise DataError(f"{path}: unreadable or corrupt image ({exc})") from None
+
+
 @dataclass
 class ImageSource:
     """A sequence of frames with what is known about them.
 
     Attributes:
-        path: what the user gave. kind: ``"kitti"``, ``"folder"`` or ``"video"``.
+        path: what the user gave. kind: ``"kitti"``, ``"kitti_raw"``, ``"folder"`` or ``"video"``.
         size: ``(width, height)`` of every frame. stems: one name per frame (output file stems).
         times: ``(N,)`` seconds, or None. times_path: where they came from.
-        calib_path: the KITTI ``calib.txt`` of a sequence folder, or None.
+        calib_path: the KITTI ``calib.txt`` of a sequence folder or the ``calib_cam_to_cam.txt`` of a
+            raw drive, or None.
         fps: frame rate stored in a video, or None.
+        grayscale: whether the frames on disk have one channel (they are yielded as RGB all the same).
     """
 
     path: Path
@@ -98,9 +129,15 @@ class ImageSource:
     calib_path: Path | None = None
     fps: float | None = None
     files: list[Path] | None = None
+    grayscale: bool = False
 
     def __len__(self) -> int:
         return len(self.stems)
+
+    @property
+    def notes(self) -> list[str]:
+        """What the user should know about these frames, once per source (printed and in infer.json)."""
+        return [GRAYSCALE_NOTE] if self.grayscale else []
 
     def frames(self, limit: int | None = None) -> Iterator[tuple[str, np.ndarray]]:
         """Yield ``(stem, image (H, W, 3) uint8)`` in order, at most ``limit`` of them."""
@@ -176,20 +213,25 @@ def _video_frame_count(iio, path, meta) -> int:
 
 
 def open_source(path, camera_index: int = 2) -> ImageSource:
-    """Open a KITTI sequence folder, a folder of images, or a video file (see module docstring).
+    """Open a KITTI sequence folder, a KITTI raw drive, a folder of images, or a video file (see module docstring).
 
     Args:
-        path: the sequence folder (holds ``image_<camera_index>/``), an image folder, or a video.
-        camera_index: which KITTI camera's images to read from a sequence folder.
+        path: the sequence folder (holds ``image_<camera_index>/``), a raw drive folder (holds
+            ``image_0<camera_index>/data/``) or its ``image_0<camera_index>`` or ``.../data`` folder,
+            an image folder, or a video.
+        camera_index: which KITTI camera's images to read from a sequence folder or raw drive.
 
     Raises:
-        DataError: naming the path when it is missing, holds no images, or its frames differ in size.
+        DataError: naming the path when it is missing, holds no images, or its frames differ in size;
+            naming a raw drive's ``timestamps.txt`` when it lacks a frame's line.
+        ConfigError: ``path`` is raw camera ``N``'s folder and ``camera_index`` is not ``N``.
     """
     path = Path(path)
     if camera_index not in KITTI_CAMERAS:
         raise ConfigError(f"--camera must be one of {KITTI_CAMERAS}, got {camera_index}")
     if not path.exists():
-        raise DataError(f"{path}: not found (expected a KITTI sequence folder, a folder of images or a video file)")
+        raise DataError(f"{path}: not found (expected a KITTI sequence folder, a KITTI raw drive, a folder of images "
+                        "or a video file)")
     if path.is_file():
         if path.suffix.lower() in IMAGE_SUFFIXES:
             raise DataError(f"{path}: a single image; odometry needs at least two frames (pass their folder)")
@@ -199,6 +241,9 @@ def open_source(path, camera_index: int = 2) -> ImageSource:
                 "or give a folder of images or a KITTI sequence folder)"
             )
         return VideoSource(path)
+    raw_camera_dir = raw_camera_folder(path, camera_index)
+    if raw_camera_dir is not None:
+        return _open_raw_camera(path, raw_camera_dir)
     kitti_dirs = sorted(p.name for p in path.glob("image_[0-3]") if p.is_dir())
     if kitti_dirs:
         image_dir = path / f"image_{camera_index}"
@@ -210,12 +255,7 @@ def open_source(path, camera_index: int = 2) -> ImageSource:
         kind, calib_path = "kitti", path / "calib.txt"
     else:
         image_dir, kind, calib_path = path, "folder", None
-    files = list_images(image_dir)
-    stems = [p.stem for p in files]
-    if len(set(stems)) != len(stems):
-        duplicate = next(s for s in stems if stems.count(s) > 1)
-        raise DataError(f"{image_dir}: two images share the name {duplicate!r} (outputs are named by file stem)")
-    size = check_same_size(files)
+    files, stems, size = _listed_frames(image_dir)
     times_path = path / "times.txt"
     times = None
     if times_path.is_file():
@@ -226,7 +266,87 @@ def open_source(path, camera_index: int = 2) -> ImageSource:
         path=path, kind=kind, size=size, stems=stems, files=files,
         times=times, times_path=times_path if times is not None else None,
         calib_path=calib_path if calib_path is not None and calib_path.is_file() else None,
+        grayscale=is_grayscale(files[0]),
     )
+
+
+def _listed_frames(image_dir: Path) -> tuple[list[Path], list[str], tuple[int, int]]:
+    """``(files, stems, (width, height))`` of the images in ``image_dir``: stems unique, one size."""
+    files = list_images(image_dir)
+    stems = [p.stem for p in files]
+    if len(set(stems)) != len(stems):
+        duplicate = next(s for s in stems if stems.count(s) > 1)
+        raise DataError(f"{image_dir}: two images share the name {duplicate!r} (outputs are named by file stem)")
+    return files, stems, check_same_size(files)
+
+
+def raw_camera_folder(path, camera_index: int = 2) -> Path | None:
+    """The ``image_0N`` folder of a KITTI raw drive named by ``path``, or None when ``path`` is not one.
+
+    ``path`` may be the drive folder (then ``N = camera_index``), ``image_0N`` (holding ``data/``)
+    or ``image_0N/data``.
+
+    Raises:
+        ConfigError: ``path`` is camera ``N``'s folder and ``camera_index`` differs (the intrinsics
+            and the camera's place in the rig follow ``camera_index``, so a silent mismatch would be wrong).
+        DataError: a drive folder without ``image_0<camera_index>`` (naming the cameras it has).
+    """
+    path = Path(path)
+    if path.name == "data" and RAW_CAMERA_DIR.fullmatch(path.parent.name):
+        camera_dir = path.parent
+    elif RAW_CAMERA_DIR.fullmatch(path.name) and (path / "data").is_dir():
+        camera_dir = path
+    else:
+        cameras = sorted(p.name for p in path.glob("image_0[0-3]") if p.is_dir())
+        if not cameras:
+            return None
+        camera_dir = path / f"image_0{camera_index}"
+        if not camera_dir.is_dir():
+            raise DataError(f"{camera_dir}: not found; this KITTI raw drive has {', '.join(cameras)} "
+                            "(choose one with --camera)")
+        return camera_dir
+    named = int(RAW_CAMERA_DIR.fullmatch(camera_dir.name).group(1))
+    if named != camera_index:
+        raise ConfigError(f"{path}: this is raw camera {named}'s folder ({camera_dir.name}) but --camera is "
+                          f"{camera_index}; pass --camera {named}")
+    return camera_dir
+
+
+def _open_raw_camera(path: Path, camera_dir: Path) -> ImageSource:
+    """The frames of ``camera_dir`` (``DRIVE/image_0N``), its timestamps and the date's calibration."""
+    files, stems, size = _listed_frames(camera_dir / "data")
+    times_path = camera_dir / "timestamps.txt"
+    times = raw_frame_times(times_path, stems) if times_path.is_file() else None
+    calib_path = camera_dir.parent.parent / RAW_CALIB_NAME  # DATE/calib_cam_to_cam.txt
+    return ImageSource(
+        path=path, kind="kitti_raw", size=size, stems=stems, files=files,
+        times=times, times_path=times_path if times is not None else None,
+        calib_path=calib_path if calib_path.is_file() else None, grayscale=is_grayscale(files[0]),
+    )
+
+
+def raw_frame_times(path, stems: list[str]) -> np.ndarray:
+    """``(N,)`` seconds from the first of ``stems``, read from a raw ``timestamps.txt``.
+
+    Raw frames are named by their number (``0000000005.png``) and line ``k + 1`` of the file stamps
+    frame ``k``, so a drive copied in part (or with gaps) still gets each frame's own time.
+    Frames with other names are matched to the lines in order, which needs one line per frame.
+
+    Raises:
+        DataError: naming ``path`` when a frame has no line.
+    """
+    ns = read_raw_timestamps_ns(path)
+    if all(stem.isdigit() for stem in stems):
+        lines = np.array([int(stem) for stem in stems], dtype=np.int64)
+        if lines.max() >= len(ns):
+            raise DataError(f"{path}: {len(ns)} timestamps, but frame {stems[int(lines.argmax())]} needs line "
+                            f"{int(lines.max()) + 1}")
+    elif len(ns) == len(stems):
+        lines = np.arange(len(stems))
+    else:
+        raise DataError(f"{path}: {len(ns)} timestamps for {len(stems)} frames (not named by frame number, "
+                        "so they are matched in order)")
+    return (ns[lines] - ns[lines[0]]) / 1e9
 
 
 # ---------------------------------------------------------------------------------------------
@@ -262,7 +382,7 @@ class CameraSetup:
         intrinsics_from: where they came from (for infer.json).
         T_cam0_camera: ``(4, 4)`` pose of this camera in cam0's frame (rectified rig: an x shift),
             or None when no calib is known; then trajectories stay in the camera's own frame.
-        calib_path: the calib.txt used, or None.
+        calib_path: the calib file used (``calib.txt`` or ``calib_cam_to_cam.txt``), or None.
     """
 
     camera: Camera
@@ -271,9 +391,39 @@ class CameraSetup:
     calib_path: Path | None = None
 
 
+def read_camera_calib(path, camera_index: int) -> tuple[KittiCalib, str]:
+    """A KITTI calib file with a row for camera ``camera_index``, and that row's name.
+
+    ``calib_cam_to_cam.txt`` (KITTI raw) is read with
+    :func:`~undeepvo.data.kitti_raw.read_raw_calib` (its folder's files) as ``P_rect_0i -> Pi``;
+    any other name as an odometry ``calib.txt`` (:func:`~undeepvo.data.kitti.read_calib`).
+
+    Returns:
+        ``(calib, row)``: ``calib.P[f"P{camera_index}"]`` is the camera's ``(3, 4)`` rectified projection;
+        ``row`` is its name in the file (``"P_rect_02"`` or ``"P2"``).
+
+    Raises:
+        DataError: naming the file and the row it lacks, or a malformed line.
+    """
+    path = Path(path)
+    if path.name == RAW_CALIB_NAME:
+        row = f"P_rect_0{camera_index}"
+        raw = read_raw_calib(path.parent)
+        if camera_index not in raw.cameras or raw.cameras[camera_index].P_rect is None:
+            raise DataError(f"{path}: no {row} line (camera {camera_index}'s rectified projection, which --camera "
+                            f"{camera_index} needs)")
+        return raw.rectified(), row
+    row = f"P{camera_index}"
+    calib = read_calib(path)
+    if row not in calib.P:
+        raise DataError(f"{path}: no {row} line (camera {camera_index}'s projection, which --camera {camera_index} needs)")
+    return calib, row
+
+
 def resolve_camera(source: ImageSource, camera=None, calib=None, camera_index: int = 2) -> CameraSetup:
     """Intrinsics for ``source``: ``camera`` (a :class:`Camera`, ``"fx,fy,cx,cy"`` or 4 numbers),
-    else ``calib`` (a KITTI calib.txt, row ``P<camera_index>``), else the sequence's own calib.txt.
+    else ``calib`` (a KITTI calib.txt, row ``P<camera_index>``, or a raw ``calib_cam_to_cam.txt``, row
+    ``P_rect_0<camera_index>``), else the sequence's own calib.txt or the raw drive's ``calib_cam_to_cam.txt``.
 
     A :class:`Camera` for another image size is resized to the frames' size. Extrinsics
     (``T_cam0_camera``) come from whichever calib is known, even when ``camera`` gives the intrinsics.
@@ -288,7 +438,7 @@ def resolve_camera(source: ImageSource, camera=None, calib=None, camera_index: i
     calib_path = Path(calib) if calib is not None else source.calib_path
     if calib is not None and not calib_path.is_file():
         raise DataError(f"{calib_path}: calib file not found (--calib)")
-    kitti_calib = read_calib(calib_path) if calib_path is not None else None
+    kitti_calib, row = read_camera_calib(calib_path, camera_index) if calib_path is not None else (None, None)
     T_cam0_camera = None
     if kitti_calib is not None:
         T_cam0_camera = np.eye(4)
@@ -303,12 +453,14 @@ def resolve_camera(source: ImageSource, camera=None, calib=None, camera_index: i
             origin = "--intrinsics"
         return CameraSetup(cam, origin, T_cam0_camera, calib_path)
     if kitti_calib is None:
+        found = (f"; a KITTI raw drive uses {source.files[0].parents[3] / RAW_CALIB_NAME}, which is not there"
+                 if source.kind == "kitti_raw" else "; a KITTI sequence folder uses its calib.txt")
         raise ConfigError(
             f"{source.path}: no intrinsics: pass --intrinsics fx,fy,cx,cy (pixels at the images' size) "
-            f"or --calib FILE (KITTI calib.txt); a KITTI sequence folder uses its calib.txt"
+            f"or --calib FILE (KITTI calib.txt or calib_cam_to_cam.txt){found}"
         )
     cam = kitti_calib.camera(camera_index, width, height)
-    return CameraSetup(cam, f"{calib_path} P{camera_index}", T_cam0_camera, calib_path)
+    return CameraSetup(cam, f"{calib_path} {row}", T_cam0_camera, calib_path)
 
 
 def camera_to_cam0(poses: np.ndarray, T_cam0_camera: np.ndarray) -> np.ndarray:

@@ -261,12 +261,31 @@ def _write_depth_frame(depth_dir: Path, png_dir: Path, stem: str, depth: np.ndar
     write_image(png_dir / f"{stem}.png", depth_to_png_array(depth))
 
 
-def _ground_truth_path(source: ImageSource) -> Path | None:
-    """``root/poses/NN.txt`` beside a KITTI sequence ``root/sequences/NN``, if present."""
-    if source.kind != "kitti":
-        return None
-    candidate = source.path.resolve().parent.parent / "poses" / f"{source.path.resolve().name}.txt"
-    return candidate if candidate.is_file() else None
+def _ground_truth(source: ImageSource, setup, camera_index: int, count: int) -> tuple[np.ndarray | None, str | None, list]:
+    """GT poses of the first ``count`` frames, in the frame ``poses.txt`` is written in, where they
+    came from, and notes for the user (why a raw drive's oxts could not be used).
+
+    A KITTI sequence ``root/sequences/NN``: ``root/poses/NN.txt`` (cam0). A KITTI raw drive: its oxts
+    (:func:`~undeepvo.data.oxts.drive_ground_truth`, the input camera), when the drive has them
+    for exactly its images (a partial copy has none). Otherwise ``(None, None, notes)``.
+    """
+    from undeepvo.data.kitti import read_poses
+
+    if source.kind == "kitti" and setup.T_cam0_camera is not None:
+        path = source.path.resolve().parent.parent / "poses" / f"{source.path.resolve().name}.txt"
+        return (read_poses(path)[:count], str(path), []) if path.is_file() else (None, None, [])
+    if source.kind == "kitti_raw" and source.files:
+        from undeepvo.data.oxts import drive_ground_truth
+
+        drive_dir = source.files[0].parent.parent.parent  # DRIVE/image_0N/data/FRAME.png
+        if not (drive_dir / "oxts").is_dir():
+            return None, None, []
+        try:
+            poses = drive_ground_truth(drive_dir.parent.parent, f"{drive_dir.parent.name}/{drive_dir.name}", camera_index)
+        except DataError as exc:
+            return None, None, [f"no ground truth drawn from the oxts: {exc}"]
+        return poses[:count], f"{drive_dir / 'oxts'} (camera {camera_index})", []
+    return None, None, []
 
 
 def run_sequence(
@@ -292,12 +311,14 @@ def run_sequence(
     """Odometry and depth over a whole sequence, written to ``out_dir``.
 
     Args:
-        source: a KITTI sequence folder, a folder of images, a video file, or an :class:`ImageSource`.
+        source: a KITTI sequence folder, a KITTI raw drive (or its ``image_0N`` folder), a folder of images,
+            a video file, or an :class:`ImageSource` (see :func:`~undeepvo.inference.io.open_source`).
         checkpoint_or_engine: checkpoint path, ``undeepvo export --fast`` folder, or
             :class:`~undeepvo.inference.engine.Engine` (then ``device`` and ``precision`` are the engine's own). device: None picks cuda when available.
         camera: intrinsics at the images' size (:class:`Camera`, ``"fx,fy,cx,cy"`` or 4 numbers);
             None: from ``calib`` or the sequence's ``calib.txt``.
-        calib: a KITTI calib.txt; ``camera_index`` picks its ``P`` row and the camera of a sequence folder.
+        calib: a KITTI calib.txt or raw calib_cam_to_cam.txt; ``camera_index`` picks its ``P`` (``P_rect_0N``) row
+            and the camera of a sequence folder or raw drive.
         batch: frames per network call. depth: write depth maps. depth_size: ``"input"`` (the
             images' size, so ``eval depth`` compares against GT directly) or ``"network"``.
         max_frames: use only the first frames. fps: timestamps for TUM output (see :func:`frame_times`).
@@ -316,7 +337,8 @@ def run_sequence(
     ``depth/<stem>.npy`` (float32 metres), ``depth_png/<stem>.png``, ``trajectory.png``, ``infer.json``.
 
     Returns:
-        The metadata written to ``infer.json``: frames, intrinsics, focal scale, ``pose_frame``
+        The metadata written to ``infer.json``: frames, intrinsics, ``calib`` (the calib file used, or
+        None), ``grayscale`` and ``notes`` (what to know about the input, e.g. grayscale frames), focal scale, ``pose_frame``
         (``"cam0"`` or ``"camera"``: the input camera's own frame), timing (``frames_per_s``
         end to end, ``network_frames_per_s``), ``path_length_m``, ``video`` (see
         :meth:`~undeepvo.inference.video.TrajectoryVideo.info`; None without one) and ``paths`` (name -> file).
@@ -390,14 +412,15 @@ def _run_into(source, checkpoint_or_engine, out_dir, camera=None, *, calib=None,
         raise DataError(f"{source.path}: {len(source)} frame(s); odometry needs at least two images")
     setup = resolve_camera(source, camera, calib, camera_index)
     times, times_from = frame_times(source, count, fps)
-    gt_path = _ground_truth_path(source) if setup.T_cam0_camera is not None else None
+    # A raw drive's trajectory stays in its camera's frame: its GT (`undeepvo eval export-poses`,
+    # the oxts) is that camera's. An odometry sequence's goes to cam0, like poses/NN.txt.
+    T_cam0_camera = setup.T_cam0_camera if source.kind != "kitti_raw" else None
+    reference, reference_from, gt_notes = _ground_truth(source, setup, camera_index, count)
     video_out = None
     if video is not None:
-        from undeepvo.data.kitti import read_poses
         from undeepvo.inference.video import TrajectoryVideo, frame_rate
 
-        video_out = TrajectoryVideo(video, frame_rate(times), setup.T_cam0_camera,
-                                    read_poses(gt_path)[:count] if gt_path is not None else None)
+        video_out = TrajectoryVideo(video, frame_rate(times), T_cam0_camera, reference)
     engine = load_engine(checkpoint_or_engine, device, precision, refine)
     out = Path(out_dir)
     depth_dir, png_dir = out / "depth", out / "depth_png"
@@ -437,21 +460,19 @@ def _run_into(source, checkpoint_or_engine, out_dir, camera=None, *, calib=None,
         raise DataError(f"{source.path}: read {len(poses_camera)} frames, expected {count}")
     elapsed = time.perf_counter() - start
 
-    if setup.T_cam0_camera is not None:
-        poses, pose_frame = camera_to_cam0(poses_camera, setup.T_cam0_camera), "cam0"
+    if T_cam0_camera is not None:
+        poses, pose_frame = camera_to_cam0(poses_camera, T_cam0_camera), "cam0"
     else:
         poses, pose_frame = poses_camera, "camera"
     paths = {"poses": out / "poses.txt", "poses_tum": out / "poses_tum.txt", "metadata": out / METADATA_NAME}
     write_poses(paths["poses"], poses)
     write_tum(paths["poses_tum"], times, poses)
     if plot:
-        from undeepvo.data.kitti import read_poses
         from undeepvo.inference.plots import plot_top_view
 
-        reference = read_poses(gt_path)[:count] if gt_path is not None else None
         paths["trajectory_plot"] = plot_top_view(
             poses, out / "trajectory.png", title=f"undeepvo infer: {source.path.name} ({count} frames)",
-            reference=reference, reference_label=f"ground truth ({gt_path.name})" if gt_path else "",
+            reference=reference, reference_label="ground truth" if reference_from else "",
         )
     if depth:
         paths["depth"], paths["depth_png"] = depth_dir, png_dir
@@ -473,13 +494,16 @@ def _run_into(source, checkpoint_or_engine, out_dir, camera=None, *, calib=None,
         "network_size": list(engine.size),
         "intrinsics": setup.camera.to_dict(),
         "intrinsics_from": setup.intrinsics_from,
+        "calib": str(setup.calib_path) if setup.calib_path is not None else None,
+        "grayscale": source.grayscale,
+        "notes": source.notes + gt_notes,
         "train_camera": engine.train_camera.to_dict(),
         "focal_scale": engine.focal_scale(setup.camera),
         "camera_index": camera_index if setup.calib_path is not None else None,
         "pose_frame": pose_frame,
         "T_cam0_camera": setup.T_cam0_camera.tolist() if setup.T_cam0_camera is not None else None,
         "timestamps_from": times_from,
-        "ground_truth": str(gt_path) if gt_path is not None else None,
+        "ground_truth": reference_from,
         "path_length_m": float(steps.sum()),
         "depth_size": (list(source.size) if depth_size == "input" else list(engine.size)) if depth else None,
         "device": str(engine.device),

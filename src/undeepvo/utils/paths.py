@@ -125,6 +125,20 @@ def written_depth_npz(path: Path) -> bool:
     return bool(names) and all(_GT_MEMBER.match(n) for n in names)
 
 
+# One number as undeepvo.data.kitti.write_poses writes it (%.9e); KITTI's own pose files use %e.
+_POSE_NUMBER = re.compile(r"-?\d\.\d{9}e[+-]\d{2,3}")
+
+
+def written_poses(path: Path) -> bool:
+    """A KITTI pose file in undeepvo's own number format (12 ``%.9e`` numbers a line), e.g. from
+    ``eval export-poses``; KITTI's and other tools' pose files (``%e``) are not."""
+    try:
+        lines = [line.split() for line in Path(path).read_text(encoding="ascii").splitlines() if line.strip()]
+    except (OSError, UnicodeDecodeError):
+        return False
+    return bool(lines) and all(len(n) == 12 and all(_POSE_NUMBER.fullmatch(v) for v in n) for n in lines)
+
+
 def has_entry(name: str) -> Recogniser:
     """Recognise a folder by one entry it always holds, e.g. ``infer.json``."""
     return lambda folder: (Path(folder) / name).exists()
