@@ -90,6 +90,8 @@ def dataset(root, **kwargs) -> StereoPairDataset:
     # These tests were written for reversal on and mirroring off; the mirror has its own tests below.
     kwargs.setdefault("flip_prob", 0.0)
     kwargs.setdefault("reverse_prob", 0.5)
+    # The panning sequence's straight pairs do not move at all; the stationary pairs have their own tests.
+    kwargs.setdefault("static_threshold", 0.0)
     return StereoPairDataset(root, ["00"], size=NET, **kwargs)
 
 

@@ -159,7 +159,8 @@ def test_split_sequences_give_only_the_listed_pairs(raw_drive, tmp_path):
     data = StereoPairDataset(raw_drive["root"], [seq], size=(64, 32), augment=False)
     assert len(data) == 3
     assert [(int(s["frame_k"]), int(s["frame_k1"])) for s in data] == [(1, 2), (3, 4), (4, 5)]
-    augmented = StereoPairDataset(raw_drive["root"], [seq], size=(64, 32), augment=True, cache=False)
+    # The synthetic drive starts from a standstill: keep its stationary pairs (tests/test_real_training.py).
+    augmented = StereoPairDataset(raw_drive["root"], [seq], size=(64, 32), augment=True, cache=False, static_threshold=0.0)
     assert augmented.turn_shifts.shape == (3,) and len(augmented) >= 3
     listed.write_text(f"{folder} 1 l\n2000_01_01/2000_01_01_drive_0009_sync 4 l\n")
     with pytest.raises(DataError, match=r"train_files.txt:2: .*drive_0009_sync: raw drive folder not found"):
@@ -171,7 +172,7 @@ def test_split_sequences_give_only_the_listed_pairs(raw_drive, tmp_path):
 
 def test_training_on_a_split(raw_drive, tmp_path):
     config = resolve_config("cpu", overrides=[
-        "data.size=[64, 32]", "model.width=0.125", "train.batch_size=2", "train.threads=1",
+        "data.size=[64, 32]", "model.width=0.125", "train.batch_size=2", "train.threads=1", "data.static_threshold=0",
         f'data.root="{raw_drive["root"]}"', f'data.split="{raw_drive["split_dir"]}"'])
     summary = train(config, tmp_path / "run", steps=2, progress=False)
     assert summary["step"] == 2

@@ -63,11 +63,13 @@ def _one_pair_at_a_time(images, depths, poses, K, baseline, weights):
         img = {key: torch.nn.functional.interpolate(images[key], size=(h, w), mode="area") if s else images[key] for key in KEYS}
         for t in ("k", "k1"):
             dl, dr = stereo_disparities(d[f"left_{t}"], d[f"right_{t}"], K_s, baseline)
-            sums["spatial_photometric"] += spatial_photometric_loss(img[f"left_{t}"], img[f"right_{t}"], dl, dr, weights["ssim_weight"])[0]
+            sums["spatial_photometric"] += spatial_photometric_loss(img[f"left_{t}"], img[f"right_{t}"], dl, dr, weights["ssim_weight"],
+                                                                    exposure=weights["exposure_compensation"])[0]
             sums["disparity_consistency"] += disparity_consistency_loss(dl, dr)
         for side in ("left", "right"):
             photo, geo, _, _ = temporal_losses(img[f"{side}_k"], img[f"{side}_k1"], d[f"{side}_k"], d[f"{side}_k1"], T[side], K_s,
-                                               weights["ssim_weight"], weights["relative_registration"])
+                                               weights["ssim_weight"], weights["relative_registration"],
+                                               exposure=weights["exposure_compensation"])
             sums["temporal_photometric"] += photo
             sums["geometric_registration"] += geo
         sums["smoothness"] += sum(edge_aware_smoothness(d[key], img[key], weights["smoothness_space"]) for key in KEYS) / 2**s

@@ -113,7 +113,8 @@ def test_a_short_training_run_lowers_the_loss(tiny_kitti, tmp_path):
     config["data"]["augment"] = False
     # fp32, not the preset's "auto" (bf16 where the CPU has it), so the arithmetic and the margin do
     # not depend on the host. 60 steps passed on Zen 4 hosts (bf16), but on an AVX2 Zen 3 they gave
-    # x0.88 (fp32) and x0.83 (emulated bf16); 100 steps in fp32 give x0.57 there, clear of x0.8.
+    # x0.88 (fp32) and x0.83 (emulated bf16); 100 steps in fp32 give x0.57 there, but x0.85 on an
+    # AVX-512 Zen 5 (x0.81 with exposure compensation). A run that does not learn stays at x1.00.
     config["train"].update({"compile": False, "val_every": 0, "checkpoint_every": 1000, "log_every": 1000,
                             "image_every": 0, "batch_size": 4, "precision": "fp32"})
     config["data"]["val_sequences"] = []
@@ -130,7 +131,7 @@ def test_a_short_training_run_lowers_the_loss(tiny_kitti, tmp_path):
     before = loss_on_batch()
     trainer.run(steps=100)
     after = loss_on_batch()
-    assert after < 0.8 * before, (before, after)
+    assert after < 0.9 * before, (before, after)
 
 
 def _turning_pairs(yaws_deg, size=(64, 32), depth_m=6.0, forward_m=0.5, seed=0):

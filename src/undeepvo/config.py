@@ -31,6 +31,11 @@ DEFAULT_CONFIG: dict = {
         # file. Its lines name KITTI raw drives (DATE/DATE_drive_NNNN_sync under data.root) or odometry
         # sequences. val_sequences then still names odometry sequences under data.root (raw: leave None).
         "split": None,
+        # KITTI raw drives to train on when data.root is a raw root (DATE folders, e.g. 2011_09_26/):
+        # "DATE/DATE_drive_NNNN_sync" or "DATE_drive_NNNN_sync", every consecutive pair of each. None:
+        # every drive under data.root that has both cameras. val_sequences may then name drives too:
+        # their oxts GPS/IMU, where present, gives the GT poses that validation reports.
+        "drives": None,
         "size": [416, 128],  # network input (W, H); intrinsics are scaled to match
         "cameras": [2, 3],  # left, right camera indices: (2, 3) colour, (0, 1) grey
         "augment": True,
@@ -46,6 +51,18 @@ DEFAULT_CONFIG: dict = {
         # turns and 90 deg of left; trained without mirroring, its pose network called every
         # turn a right turn.
         "flip_prob": 0.5,
+        # Pairs whose median absolute grey difference (0-255, at the network size) is below this are
+        # stationary: the car stands (0: no pair is). Measured on the synthetic world: standing pairs
+        # 0.3-1.0, pairs moving >= 0.2 m at least 2.0; KITTI drive 2011_09_26_0001 (0.56-1.32 m a
+        # frame) 4.3-8. Of each stop, training samples only static_keep of its pairs (the first,
+        # then evenly): a long stop would fill the epoch with copies of one frame, while a few of
+        # its pairs still show the pose network that a standing car does not move.
+        "static_threshold": 1.5,
+        "static_keep": 0.1,
+        # Share of the image rows, from the bottom, where the car's own bonnet is in view (0-1);
+        # they are left out of the image losses like the black borders of rectified images, which
+        # are found by themselves (undeepvo/data/masks.py). KITTI's cameras do not see the bonnet.
+        "mask_bottom": 0.0,
         "cache": True,  # keep resized images in memory (PNG decoding dominates on small CPUs)
         "num_workers": 0,
     },
@@ -98,6 +115,10 @@ DEFAULT_CONFIG: dict = {
         # false: a pose network still learning pulls depth towards its own motion errors (measured
         # there; see the preset below and the README's "Deliberate choices").
         "temporal_trains_depth": True,
+        # Scale each synthesised view by the per-channel gain that matches its mean to the target's
+        # before comparing (losses/photometric.exposure_gain): real cameras differ in exposure (KITTI's
+        # left and right colour images by 0.4-3 %), and auto exposure changes it between frames.
+        "exposure_compensation": True,
     },
     "train": {
         "batch_size": 8,
@@ -218,7 +239,11 @@ def parse_override(item: str) -> dict:
 # Keys added after checkpoints were first written, whose default today differs from what the code
 # did before they existed: a stored config without the key gets the old behaviour, not the new
 # default (other missing keys take their default, which is the old behaviour).
-LEGACY_VALUES = {("model", "pose_mirror_equivariant"): False}
+LEGACY_VALUES = {
+    ("model", "pose_mirror_equivariant"): False,
+    ("loss", "exposure_compensation"): False,
+    ("data", "static_threshold"): 0.0,
+}
 
 
 def complete_config(config: dict) -> dict:
@@ -359,6 +384,7 @@ SCHEMA: dict[str, dict[str, Value]] = {
         "train_sequences": _list(Value("str"), min_length=1, nullable=True),
         "val_sequences": _list(Value("str"), nullable=True),
         "split": Value("str", nullable=True),
+        "drives": _list(Value("str"), min_length=1, nullable=True),
         "size": _list(_int(16, 8192), length=2),
         "cameras": _list(_int(0, 3), length=2),
         "augment": _BOOL,
@@ -367,6 +393,9 @@ SCHEMA: dict[str, dict[str, Value]] = {
         "turn_fraction": _PROBABILITY,
         "reverse_prob": _PROBABILITY,
         "flip_prob": _PROBABILITY,
+        "static_threshold": _float(0, 255),
+        "static_keep": _float(0, 1, low_open=True),
+        "mask_bottom": _float(0, 1, high_open=True),
         "cache": _BOOL,
         "num_workers": _int(0),
     },
@@ -398,6 +427,7 @@ SCHEMA: dict[str, dict[str, Value]] = {
         "smoothness_space": _choice("depth", "disparity"),
         "temporal_both_sides": _BOOL,
         "temporal_trains_depth": _BOOL,
+        "exposure_compensation": _BOOL,
     },
     "train": {
         "batch_size": _int(1),

@@ -15,11 +15,12 @@ def add_parser(sub) -> None:
     p = sub.add_parser(
         "train",
         help="train depth and pose networks on stereo sequences (torchrun for multi-GPU)",
-        description="Train UnDeepVO on a KITTI-layout dataset. Multi-GPU: torchrun --nproc_per_node G -m undeepvo train ... "
+        description="Train UnDeepVO on a KITTI-layout dataset (odometry sequences or raw drives). Multi-GPU: torchrun --nproc_per_node G -m undeepvo train ... "
         "Ctrl-C (SIGINT) or SIGTERM stops after the current step and writes a checkpoint; --resume continues it.",
     )
-    p.add_argument("--data", help="dataset root (KITTI odometry layout, e.g. from `undeepvo synth`); "
-                   "with --resume: where the run's dataset is now, if it moved")
+    p.add_argument("--data", help="dataset root: KITTI odometry layout (sequences/, e.g. from `undeepvo synth`) or a "
+                   "KITTI raw root (DATE/ folders with their calib files and drives; all drives, or those of "
+                   "data.drives or data.split); with --resume: where the run's dataset is now, if it moved")
     p.add_argument("--preset", choices=["paper", "cpu"], help=f"base configuration (default: {DEFAULT_PRESET})")
     p.add_argument("--out", required=True, help="run folder (checkpoints/last.pt, config.json, tensorboard/)")
     p.add_argument("--config", help="JSON file of config overrides")

@@ -25,6 +25,7 @@ from torch.utils.data import Dataset
 from undeepvo.config import DEFAULT_CONFIG, DEFAULT_SIZE
 from undeepvo.data.augment import photometric_augment, sample_photometric_params, turn_shift, turning_repeats
 from undeepvo.data.kitti import KittiSequence
+from undeepvo.data.masks import camera_mask, sample_indices
 from undeepvo.errors import DataError
 from undeepvo.geometry.camera import Camera
 
@@ -65,6 +66,42 @@ def resize_depth(depth: np.ndarray, width: int, height: int) -> np.ndarray:
     """
     tensor = torch.from_numpy(np.ascontiguousarray(depth, dtype=np.float32))[None, None]
     return F.interpolate(tensor, size=(height, width), mode="nearest-exact")[0, 0].numpy()
+
+
+def motion_score(image_k: np.ndarray, image_k1: np.ndarray) -> float:
+    """How much a frame pair changes: the median absolute grey difference, 0-255.
+
+    The median, not the mean: traffic passing a standing car changes a part of the image, the
+    car's own motion changes nearly all of it (see ``data.static_threshold`` in the config).
+
+    Args:
+        image_k, image_k1: ``(H, W, C)`` uint8 of one size.
+    """
+    grey_k = np.asarray(image_k, dtype=np.float32).mean(-1)
+    grey_k1 = np.asarray(image_k1, dtype=np.float32).mean(-1)
+    return float(np.median(np.abs(grey_k1 - grey_k)))
+
+
+def thin_stationary(static: np.ndarray, sequence: np.ndarray, frame: np.ndarray, keep: float) -> np.ndarray:
+    """Which stationary pairs to leave out: ``(P,)`` bool.
+
+    Of each run of consecutive stationary pairs (one stop), the first and then every
+    ``round(1 / keep)``-th are kept: a short stop keeps its pairs, a long one only ``keep`` of
+    them, so a minute at a red light cannot fill an epoch with copies of one frame, and the pose
+    network still sees that a standing car does not move.
+
+    Args:
+        static: ``(P,)`` bool, the stationary pairs. sequence, frame: ``(P,)`` each pair's sequence
+            and first frame (pairs of one sequence in frame order). keep: in ``(0, 1]``.
+    """
+    every = max(1, int(round(1.0 / keep)))
+    dropped = np.zeros(len(static), dtype=bool)
+    position = 0  # index of the pair inside its run of stationary pairs
+    for i in range(len(static)):
+        consecutive = i > 0 and sequence[i] == sequence[i - 1] and frame[i] == frame[i - 1] + 1 and static[i - 1]
+        position = position + 1 if static[i] and consecutive else 0
+        dropped[i] = bool(static[i]) and position % every != 0
+    return dropped
 
 
 def _to_float_rgb(image: np.ndarray) -> torch.Tensor:
@@ -120,6 +157,12 @@ class StereoPairDataset(Dataset):
         turn_threshold_deg: a pair is turning when its image-estimated yaw ``atan(|shift| / fx)`` is at
             least this (1 deg: about 18 % of KITTI 00-10 GT pairs).
         max_turn_repeat: at most this many copies of one turning pair per epoch.
+        static_threshold: pairs whose :func:`motion_score` is below this are stationary (0: none
+            are); with ``augment`` (training), only ``static_keep`` of them are sampled
+            (:func:`thin_stationary`). See ``data.static_threshold`` in the config.
+        static_keep: share of the stationary pairs kept, in ``(0, 1]``.
+        mask_bottom: share of the rows at the bottom that each camera's pixel mask leaves out (a
+            bonnet); black rectification borders are masked by themselves (:mod:`undeepvo.data.masks`).
 
     A sample (``__getitem__``) is a dict of tensors (default collate works):
         ``left_k``, ``left_k1``, ``right_k``, ``right_k1``: ``(3, H, W)`` float32 in ``[0, 1]``;
@@ -127,6 +170,7 @@ class StereoPairDataset(Dataset):
         ``index``: ``()`` int64 sample index; ``reversed``: ``()`` bool;
         ``sequence``: ``()`` int64 index into :attr:`sequences`; ``frame_k``, ``frame_k1``: ``()`` int64
         frame numbers of the ``_k`` and ``_k1`` images (swapped when reversed);
+        when :attr:`has_masks`: ``mask_left``, ``mask_right`` ``(1, H, W)`` float32 pixel masks (1 = scene);
         with ``include_gt``: ``gt_T_k_k1`` ``(4, 4)`` float32 (left camera, identity without poses),
         ``has_gt_pose`` ``()`` bool, ``gt_depth_k`` ``(1, H, W)`` float32 (zeros without ``depth_N``),
         ``has_gt_depth`` ``()`` bool.
@@ -150,6 +194,9 @@ class StereoPairDataset(Dataset):
         cameras=tuple(_DATA["cameras"]),
         turn_threshold_deg: float = 1.0,
         max_turn_repeat: int = 10,
+        static_threshold: float = _DATA["static_threshold"],
+        static_keep: float = _DATA["static_keep"],
+        mask_bottom: float = _DATA["mask_bottom"],
     ):
         self.root = Path(root)
         if isinstance(sequences, (str, bytes)):
@@ -174,6 +221,15 @@ class StereoPairDataset(Dataset):
         self.turn_fraction = float(turn_fraction)
         self.turn_threshold_deg = float(turn_threshold_deg)
         self.max_turn_repeat = int(max_turn_repeat)
+        if not 0.0 <= static_threshold <= 255.0:
+            raise ValueError(f"static_threshold must be in [0, 255] grey levels, got {static_threshold}")
+        self.static_threshold = float(static_threshold)
+        if not 0.0 < static_keep <= 1.0:
+            raise ValueError(f"static_keep must be in (0, 1], got {static_keep}")
+        self.static_keep = float(static_keep)
+        if not 0.0 <= mask_bottom < 1.0:
+            raise ValueError(f"mask_bottom must be in [0, 1), got {mask_bottom}")
+        self.mask_bottom = float(mask_bottom)
         if int(seed) != seed or seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
         self.seed = int(seed)
@@ -206,9 +262,22 @@ class StereoPairDataset(Dataset):
         if self.cache:
             self._left, self._right, self._depth = self._load_all()
         self._turn_shifts: np.ndarray | None = None
+        self._motion_scores: np.ndarray | None = None
+        #: Per sequence ``(left, right)`` pixel masks ``(H, W)`` float32 at the network size.
+        self.masks = [self._camera_masks(s) for s in range(len(self.sequences))]
+        self.has_masks = any(not (m == 1).all() for pair in self.masks for m in pair)
+        self._mask_tensors = [tuple(torch.from_numpy(m)[None] for m in pair) for pair in self.masks]
         self._sample_pairs = np.arange(len(self.pair_frame))
+        #: Unique pairs found stationary, and those of them left out (training only; see thin_stationary).
+        self.static_pairs = np.zeros(len(self.pair_frame), dtype=bool)
+        self.dropped_pairs = np.zeros(len(self.pair_frame), dtype=bool)
+        if self.augment and self.static_threshold > 0:
+            self.static_pairs = self.motion_scores < self.static_threshold
+            self.dropped_pairs = thin_stationary(self.static_pairs, self.pair_sequence, self.pair_frame, self.static_keep)
+            self._sample_pairs = self._sample_pairs[~self.dropped_pairs]
         if self.augment and self.rotation_aug:
-            repeats = turning_repeats(self.is_turning, self.turn_fraction, self.max_turn_repeat)
+            turning = self.is_turning[self._sample_pairs]
+            repeats = turning_repeats(turning, self.turn_fraction, self.max_turn_repeat)
             self._sample_pairs = np.repeat(self._sample_pairs, repeats)
 
     # -- public helpers ----------------------------------------------------------------------------------
@@ -262,6 +331,13 @@ class StereoPairDataset(Dataset):
         return self.turn_scores >= self.turn_threshold_deg
 
     @property
+    def motion_scores(self) -> np.ndarray:
+        """``(P,)`` float64 :func:`motion_score` (0-255) of the left images of every unique pair."""
+        if self._motion_scores is None:
+            self._motion_scores = self._measure_pairs(lambda s, a, b: motion_score(a, b))
+        return self._motion_scores
+
+    @property
     def sample_pairs(self) -> np.ndarray:
         """``(len(self),)`` int64: the unique pair each sample index reads (turning pairs repeated)."""
         return self._sample_pairs
@@ -296,6 +372,12 @@ class StereoPairDataset(Dataset):
             K[0, 2] = (self.width - 1) - K[0, 2]
         if jitter:
             images = photometric_augment(images, *params)
+        masks = {}
+        if self.has_masks:
+            left_mask, right_mask = self._mask_tensors[s]
+            if flip:  # as the images: mirrored, and the cameras swapped
+                left_mask, right_mask = right_mask.flip(-1), left_mask.flip(-1)
+            masks = {"mask_left": left_mask.clone(), "mask_right": right_mask.clone()}
         sample = {
             "left_k": images[0], "left_k1": images[1], "right_k": images[2], "right_k1": images[3],
             "K": K,
@@ -306,6 +388,7 @@ class StereoPairDataset(Dataset):
             "sequence": torch.tensor(s, dtype=torch.int64),
             "frame_k": torch.tensor(a, dtype=torch.int64),
             "frame_k1": torch.tensor(b, dtype=torch.int64),
+            **masks,
         }
         if self.include_gt:
             sample.update(self._ground_truth(s, a, b, flip))
@@ -365,14 +448,27 @@ class StereoPairDataset(Dataset):
             depths.append(np.stack([resize_depth(seq.read_depth(i), *size) for i in frames]) if wants_depth else None)
         return lefts, rights, depths
 
-    def _measure_turn_shifts(self) -> np.ndarray:
-        """Signed shift (network px) between the left images of every unique pair; see :func:`turn_shift`."""
-        shifts = np.zeros(len(self.pair_frame), dtype=np.float64)
+    def _camera_masks(self, s: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(left, right)`` pixel masks of sequence ``s`` from a sample of its frames (:mod:`undeepvo.data.masks`)."""
+        frames = sample_indices(len(self.sequences[s]))
+        return tuple(camera_mask(np.stack([self._image(s, int(i), side) for i in frames]), self.mask_bottom)
+                     for side in ("left", "right"))
+
+    def _measure_pairs(self, measure) -> np.ndarray:
+        """``(P,)`` float64 ``measure(s, image_k, image_k1)`` of the left images of every unique pair."""
+        values = np.zeros(len(self.pair_frame), dtype=np.float64)
         last = (None, None, None)  # (sequence, frame, image): consecutive pairs share a frame
         for pair, (s, k) in enumerate(zip(self.pair_sequence.tolist(), self.pair_frame.tolist())):
-            max_shift = math.ceil(self.cameras[s].fx * math.tan(math.radians(MAX_YAW_SEARCH_DEG)))
             previous = last[2] if last[:2] == (s, k) else self._image(s, k, "left")
             current = self._image(s, k + 1, "left")
-            shifts[pair] = turn_shift(previous, current, max_shift, TURN_ANALYSIS_WIDTH)
+            values[pair] = measure(s, previous, current)
             last = (s, k + 1, current)
-        return shifts
+        return values
+
+    def _measure_turn_shifts(self) -> np.ndarray:
+        """Signed shift (network px) between the left images of every unique pair; see :func:`turn_shift`."""
+        def shift(s, previous, current):
+            max_shift = math.ceil(self.cameras[s].fx * math.tan(math.radians(MAX_YAW_SEARCH_DEG)))
+            return turn_shift(previous, current, max_shift, TURN_ANALYSIS_WIDTH)
+
+        return self._measure_pairs(shift)

@@ -127,7 +127,34 @@ def photometric_error(synthesized: torch.Tensor, target: torch.Tensor, ssim_weig
     return ssim_weight * dssim + (1 - ssim_weight) * l1
 
 
-def masked_photometric_loss(synthesized, target, valid, ssim_weight: float = 0.85, groups: int = 1) -> torch.Tensor:
+# Bounds of the exposure gain (see exposure_gain): real stereo pairs of KITTI differ by 0.4-3 %.
+EXPOSURE_GAIN_RANGE = (0.5, 2.0)
+
+
+def exposure_gain(synthesized: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Per image and channel gain ``g`` that brings the synthesised view's mean to the target's.
+
+    Two cameras (or one camera at two instants, under auto exposure) see the same surface with a
+    different brightness: a global difference that no depth or pose explains, and which the
+    photometric error would otherwise try to explain with them. ``g`` is the ratio of the means
+    over the ``valid`` pixels, solved in closed form and detached (a nuisance, not a gradient
+    path), clamped to :data:`EXPOSURE_GAIN_RANGE`; 1 where no pixel is valid.
+
+    Args:
+        synthesized, target: ``(B, C, H, W)``. valid: ``(B, 1, H, W)`` bool.
+
+    Returns:
+        ``(B, C, 1, 1)``.
+    """
+    m = valid.to(synthesized.dtype)
+    num = (target.detach() * m).sum((2, 3), keepdim=True)
+    den = (synthesized.detach() * m).sum((2, 3), keepdim=True)
+    gain = torch.where(den > 1e-6, num / den.clamp(min=1e-6), torch.ones_like(den))
+    return gain.clamp(*EXPOSURE_GAIN_RANGE)
+
+
+def masked_photometric_loss(synthesized, target, valid, ssim_weight: float = 0.85, groups: int = 1,
+                            exposure: bool = False) -> torch.Tensor:
     """Mean photometric error over the ``valid`` pixels of a synthesised view.
 
     Invalid pixels (sampled from outside the other view) are replaced by the target before the
@@ -140,10 +167,13 @@ def masked_photometric_loss(synthesized, target, valid, ssim_weight: float = 0.8
         synthesized, target: ``(B, C, H, W)`` in [0, 1].
         valid: ``(B, 1, H, W)`` bool.
         groups: the batch is ``groups`` stacked batches of ``B / groups`` (see :func:`masked_mean`).
+        exposure: first scale the synthesised view by :func:`exposure_gain`.
 
     Returns:
         scalar.
     """
+    if exposure:
+        synthesized = synthesized * exposure_gain(synthesized, target, valid)
     filled = torch.where(valid, synthesized, target)
     return masked_mean(photometric_error(filled, target, ssim_weight), valid, groups)
 

@@ -11,7 +11,13 @@ tensor). The result is then the sum of what each group alone would give.
 
 Masks: a synthesised pixel counts only when its source position falls inside the other image
 (and, for the temporal terms, in front of the other camera). Pixels that leave the view are the
-ones no depth or pose could explain.
+ones no depth or pose could explain. Optional pixel masks ``(B, 1, H, W)`` of each camera (1 where
+the camera sees the scene; 0 on rectification borders and on the car's own bonnet, see
+:mod:`undeepvo.data.masks`) also drop a pixel whose target or source position is masked.
+
+Exposure: with ``exposure=True`` each synthesised view is first scaled by the per-channel gain
+that matches its mean to the target's (:func:`~undeepvo.losses.photometric.exposure_gain`), so a
+brightness difference between the two cameras, or between two frames, is not read as depth or motion.
 """
 
 from __future__ import annotations
@@ -41,7 +47,28 @@ def stereo_disparities(depth_left, depth_right, K, baseline):
     return depth_to_disparity(depth_left, fx, baseline), depth_to_disparity(depth_right, fx, baseline)
 
 
-def spatial_photometric_loss(left, right, disp_left, disp_right, ssim_weight: float = 0.85, groups: int = 1):
+# A pixel counts when its (bilinearly sampled, or area-downsampled) mask value is at least this:
+# only pixels with no masked neighbour in their footprint.
+MASK_WHOLE = 0.999
+
+
+def _with_mask(image, mask):
+    """``image`` with ``mask`` as one more channel, so one sampling warps both (None: ``image``)."""
+    return image if mask is None else torch.cat([image, mask.to(image.dtype)], 1)
+
+
+def _split_mask(sampled, valid, channels: int, target_mask):
+    """Undo :func:`_with_mask` after sampling: ``(image, valid)``, where ``valid`` also needs the
+    sampled source mask and the target's own mask to be whole (1) at the pixel."""
+    if target_mask is None:
+        return sampled, valid
+    whole = (sampled[:, channels:] > MASK_WHOLE) & (target_mask > MASK_WHOLE)
+    return sampled[:, :channels], valid & whole
+
+
+
+def spatial_photometric_loss(left, right, disp_left, disp_right, ssim_weight: float = 0.85, groups: int = 1,
+                             exposure: bool = False, mask_left=None, mask_right=None):
     """Left-right photometric consistency in both directions.
 
     The left view is synthesised from the right one with the left disparity, and vice versa.
@@ -49,14 +76,21 @@ def spatial_photometric_loss(left, right, disp_left, disp_right, ssim_weight: fl
     Args:
         left, right: ``(B, 3, H, W)`` a rectified stereo pair.
         disp_left, disp_right: ``(B, 1, H, W)`` disparities in pixels.
+        exposure: compensate a brightness difference between the cameras (module docstring).
+        mask_left, mask_right: optional ``(B, 1, H, W)`` pixel masks of the cameras (both or neither).
 
     Returns:
         ``(loss, left_from_right, right_from_left)``.
     """
-    left_from_right, valid_l = warp_stereo(right, disp_left, target_is_left=True)
-    right_from_left, valid_r = warp_stereo(left, disp_right, target_is_left=False)
-    loss = masked_photometric_loss(left_from_right, left, valid_l, ssim_weight, groups) + masked_photometric_loss(
-        right_from_left, right, valid_r, ssim_weight, groups
+    if (mask_left is None) != (mask_right is None):
+        raise ValueError("give both camera masks or neither")
+    C = left.shape[1]
+    left_from_right, valid_l = warp_stereo(_with_mask(right, mask_right), disp_left, target_is_left=True)
+    right_from_left, valid_r = warp_stereo(_with_mask(left, mask_left), disp_right, target_is_left=False)
+    left_from_right, valid_l = _split_mask(left_from_right, valid_l, C, mask_left)
+    right_from_left, valid_r = _split_mask(right_from_left, valid_r, C, mask_right)
+    loss = masked_photometric_loss(left_from_right, left, valid_l, ssim_weight, groups, exposure) + masked_photometric_loss(
+        right_from_left, right, valid_r, ssim_weight, groups, exposure
     )
     return loss, left_from_right, right_from_left
 
@@ -111,17 +145,18 @@ def _reproject(depth_target, T_source_target, K):
     return points_source, pix, in_front
 
 
-def _temporal_one_way(image_target, depth_target, image_source, depth_source, T_source_target, K, ssim_weight, relative, groups):
+def _temporal_one_way(image_target, depth_target, image_source, depth_source, T_source_target, K, ssim_weight, relative, groups,
+                      exposure=False, mask_target=None, mask_source=None):
     """Photometric and 3D registration error of one direction (target <- source).
 
-    One bilinear sampling fetches both the source image and the source's own 3D points.
+    One bilinear sampling fetches the source image, the source's own 3D points and its mask.
     """
     points_target_in_source, pix, in_front = _reproject(depth_target, T_source_target, K)
     source_points = backproject(depth_source, K)
-    sampled, inside = sample_image(torch.cat([image_source.float(), source_points], 1), pix)
-    valid = inside & in_front
+    sampled, inside = sample_image(_with_mask(torch.cat([image_source.float(), source_points], 1), mask_source), pix)
+    sampled, valid = _split_mask(sampled, inside & in_front, 6, mask_target)
     synthesized, sampled_points = sampled[:, :3], sampled[:, 3:]
-    photo = masked_photometric_loss(synthesized, image_target.float(), valid, ssim_weight, groups)
+    photo = masked_photometric_loss(synthesized, image_target.float(), valid, ssim_weight, groups, exposure)
     # The paper's L_geo: the target's points transformed into the source frame against the
     # source's own points at the corresponding pixel (L1 over x, y, z).
     residual = (points_target_in_source - sampled_points).abs().sum(1, keepdim=True)
@@ -133,7 +168,7 @@ def _temporal_one_way(image_target, depth_target, image_source, depth_source, T_
 
 
 def temporal_losses(image_k, image_k1, depth_k, depth_k1, T_k_k1, K, ssim_weight: float = 0.85, relative_registration: bool = True,
-                    groups: int = 1):
+                    groups: int = 1, exposure: bool = False, mask=None):
     """Temporal photometric and 3D geometric registration losses, both directions.
 
     ``I'_k`` is synthesised from ``I_{k+1}`` with ``D_k`` and the transform taking frame-k points
@@ -153,6 +188,8 @@ def temporal_losses(image_k, image_k1, depth_k, depth_k1, T_k_k1, K, ssim_weight
         T_k_k1: ``(B, 4, 4)``.
         K: ``(B, 3, 3)``.
         groups: see the module docstring.
+        exposure: compensate a brightness change between the frames (module docstring).
+        mask: optional ``(B, 1, H, W)`` pixel mask of the camera (the same at ``k`` and ``k+1``).
 
     Returns:
         ``(photometric, geometric, synthesized_k, synthesized_k1)``: each loss the sum over both
@@ -161,10 +198,11 @@ def temporal_losses(image_k, image_k1, depth_k, depth_k1, T_k_k1, K, ssim_weight
     T_k_k1 = T_k_k1.float()
     # Both directions in one pass: targets (k, k+1) from sources (k+1, k), stacked as two more groups.
     N = image_k.shape[0]
+    masks = None if mask is None else torch.cat([mask, mask])
     photo, geo, synthesized = _temporal_one_way(
         torch.cat([image_k, image_k1]), torch.cat([depth_k, depth_k1]), torch.cat([image_k1, image_k]),
         torch.cat([depth_k1, depth_k]), torch.cat([invert_se3(T_k_k1), T_k_k1]), torch.cat([K, K]), ssim_weight,
-        relative_registration, 2 * groups,
+        relative_registration, 2 * groups, exposure, masks, masks,
     )
     return photo, geo, synthesized[:N], synthesized[N:]
 

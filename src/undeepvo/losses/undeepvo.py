@@ -44,7 +44,8 @@ def _stack(tensors: dict, *names: str) -> torch.Tensor:
     return torch.cat([tensors[name] for name in names])
 
 
-def undeepvo_loss(images: dict, depths: dict, poses: dict, K: torch.Tensor, baseline: torch.Tensor, weights: dict):
+def undeepvo_loss(images: dict, depths: dict, poses: dict, K: torch.Tensor, baseline: torch.Tensor, weights: dict,
+                  masks: dict | None = None):
     """Total loss and its terms.
 
     Args:
@@ -53,6 +54,8 @@ def undeepvo_loss(images: dict, depths: dict, poses: dict, K: torch.Tensor, base
         poses: ``{"left", "right"}`` -> ``(B, 6)`` pose vectors ``T_k_k1`` from each sequence.
         K: ``(B, 3, 3)`` intrinsics at the input resolution; baseline: ``(B,)`` metres.
         weights: the config's ``loss`` section.
+        masks: optional ``{"left", "right"}`` -> ``(B, 1, H, W)`` pixel mask of each camera (1 where
+            it sees the scene), applied to every image term (see :mod:`undeepvo.losses.terms`).
 
     Returns:
         ``(total, terms, visuals)``: scalar loss, dict of detached per-term values (weighted sums
@@ -64,6 +67,7 @@ def undeepvo_loss(images: dict, depths: dict, poses: dict, K: torch.Tensor, base
     # Without temporal_trains_depth the temporal terms train the pose network only: depth is then
     # learnt from the stereo terms alone, as a constant during the temporal warps.
     temporal_trains_depth = bool(weights.get("temporal_trains_depth", True))
+    exposure = bool(weights.get("exposure_compensation", False))
     H, W = images["left_k"].shape[-2:]
     sums = {name: images["left_k"].new_zeros(()) for name in TERMS}
     sides = ("left", "right") if weights.get("temporal_both_sides", True) else ("left",)
@@ -76,12 +80,16 @@ def undeepvo_loss(images: dict, depths: dict, poses: dict, K: torch.Tensor, base
             K_s = K.float()
             img = {name: im.float() for name, im in images.items()}
             d = {name: _upsample(pyramid[s].float(), (H, W)) for name, pyramid in depths.items()}
+            m = masks
         else:
             like = depths["left_k"][s]
             h, w = like.shape[-2:]
             K_s = scale_intrinsics(K.float(), w / W, h / H)
             img = {name: _resize(im.float(), like) for name, im in images.items()}
             d = {name: pyramid[s].float() for name, pyramid in depths.items()}
+            m = None if masks is None else {side: _resize(mask.float(), like) for side, mask in masks.items()}
+        # Each image's camera mask, stacked like the images (None: every pixel counts).
+        mask_of = (lambda *names: None) if m is None else (lambda *names: torch.cat([m[n.split("_")[0]] for n in names]))
         # The pairs that share a computation are stacked along the batch (groups of B), so each op
         # runs once per scale on a bigger tensor: a quarter of the ops for eager, and a graph a
         # quarter the size for torch.compile. Each group keeps its own masked mean (losses/terms.py).
@@ -89,7 +97,9 @@ def undeepvo_loss(images: dict, depths: dict, poses: dict, K: torch.Tensor, base
         disp_l, disp_r = stereo_disparities(_stack(d, "left_k", "left_k1"), _stack(d, "right_k", "right_k1"),
                                             K_s.repeat(2, 1, 1), baseline.float().repeat(2))
         photo, l_from_r, _ = spatial_photometric_loss(_stack(img, "left_k", "left_k1"), _stack(img, "right_k", "right_k1"),
-                                                      disp_l, disp_r, weights["ssim_weight"], groups=2)
+                                                      disp_l, disp_r, weights["ssim_weight"], groups=2, exposure=exposure,
+                                                      mask_left=mask_of("left_k", "left_k1"),
+                                                      mask_right=mask_of("right_k", "right_k1"))
         sums["spatial_photometric"] = sums["spatial_photometric"] + photo
         sums["disparity_consistency"] = sums["disparity_consistency"] + disparity_consistency_loss(disp_l, disp_r, groups=2)
         # Temporal: the left and the right sequence (each both directions, see temporal_losses).
@@ -98,7 +108,8 @@ def undeepvo_loss(images: dict, depths: dict, poses: dict, K: torch.Tensor, base
             _stack(img, *(f"{side}_k" for side in sides)), _stack(img, *(f"{side}_k1" for side in sides)),
             _stack(d_t, *(f"{side}_k" for side in sides)), _stack(d_t, *(f"{side}_k1" for side in sides)),
             torch.cat([T[side] for side in sides]), K_s.repeat(len(sides), 1, 1), weights["ssim_weight"],
-            weights.get("relative_registration", True), groups=len(sides),
+            weights.get("relative_registration", True), groups=len(sides), exposure=exposure,
+            mask=mask_of(*(f"{side}_k" for side in sides)),
         )
         sums["temporal_photometric"] = sums["temporal_photometric"] + photo
         sums["geometric_registration"] = sums["geometric_registration"] + geo
@@ -130,6 +141,6 @@ class UnDeepVOLoss(nn.Module):
             raise ValueError(f"loss weights missing: {missing}")
         self.weights = dict(weights)
 
-    def forward(self, images, depths, poses, K, baseline):
+    def forward(self, images, depths, poses, K, baseline, masks=None):
         with torch.autocast(device_type=K.device.type, enabled=False):
-            return undeepvo_loss(images, depths, poses, K, baseline, self.weights)
+            return undeepvo_loss(images, depths, poses, K, baseline, self.weights, masks)

@@ -155,6 +155,33 @@ def load_model_state(payload: dict, depth_net, pose_net, path) -> None:
     load_state_checked(pose_net, models.get("pose", {}), path, "pose network")
 
 
+def load_resized_model_state(payload: dict, depth_net, pose_net, path) -> list[str]:
+    """Load a checkpoint's weights into networks built for another input size.
+
+    The depth network is fully convolutional and loads as it is. Of the pose network, every
+    tensor whose shape still matches is loaded; the others (the first fully connected layer of
+    each head, whose input is the flattened last feature map) keep their fresh initialisation.
+
+    Returns:
+        The names of the pose network's parameters that were not loaded.
+
+    Raises:
+        CheckpointError: anything else differs (another width, norm or layout).
+    """
+    models = payload.get("models") or {}
+    load_state_checked(depth_net, models.get("depth", {}), path, "depth network")
+    stored, own = models.get("pose", {}), pose_net.state_dict()
+    if set(stored) != set(own):
+        raise CheckpointError(f"{path}: pose network weights do not match the model built from the config "
+                              f"(different parameters: {sorted(set(stored) ^ set(own))[:4]})")
+    restarted = [name for name in own if stored[name].shape != own[name].shape]
+    if any(not name.endswith((".0.weight", ".0.bias")) or "head" not in name for name in restarted):
+        raise CheckpointError(f"{path}: pose network differs in more than its input size ({restarted[:4]})")
+    load_state_checked(pose_net, {name: (own[name] if name in restarted else stored[name]) for name in own},
+                       path, "pose network")
+    return restarted
+
+
 def train_camera_of(payload: dict, path):
     """The :class:`~undeepvo.geometry.camera.Camera` stored in a checkpoint ``payload``."""
     from undeepvo.geometry.camera import Camera

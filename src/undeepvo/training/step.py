@@ -97,7 +97,9 @@ class TrainStep:
         # loss loops over channels_last 3-channel images ran 1.57x slower (cpu preset, Zen 5: 68 ->
         # 107 ms forward + backward) and the whole compiled step 216 -> 191 ms.
         images = {k: batch[k].contiguous() for k in IMAGE_KEYS}
-        total, terms, visuals = self._loss(images, depths, poses, batch["K"], batch["baseline"])
+        # Pixel masks only where the data has masked pixels (StereoPairDataset.has_masks).
+        masks = {"left": batch["mask_left"], "right": batch["mask_right"]} if "mask_left" in batch else None
+        total, terms, visuals = self._loss(images, depths, poses, batch["K"], batch["baseline"], masks)
         return total, terms, visuals, depths
 
     def _first_compiled_loss(self, batch: dict):

@@ -20,10 +20,17 @@ from torch.nn.parallel import DistributedDataParallel as DDP
 from torch.utils.data import DataLoader
 
 from undeepvo.config import complete_config, resolve_config, validate_config
+from undeepvo.data.kitti_raw import drive_name, find_drives, is_raw_root, open_drives
 from undeepvo.errors import ConfigError, DataError, TrainingDiverged
 from undeepvo.losses.undeepvo import TERMS, UnDeepVOLoss
 from undeepvo.models.undeepvo import UnDeepVO
-from undeepvo.models.checkpoint import load_checkpoint, load_model_state, model_payload, save_checkpoint
+from undeepvo.models.checkpoint import (
+    load_checkpoint,
+    load_model_state,
+    load_resized_model_state,
+    model_payload,
+    save_checkpoint,
+)
 from undeepvo.training.distributed import DistInfo, barrier, cleanup, init_distributed
 from undeepvo.training.interrupt import StopSignals, interrupted
 from undeepvo.training.run_folder import check_run_folder, clear_run_folder, with_absolute_paths
@@ -82,6 +89,23 @@ def resolve_sequences(root: Path, config: dict) -> tuple[list[str], list[str]]:
     if not train:
         raise DataError(f"{seq_dir}: no training sequences")
     return train, val
+
+
+def resolve_drives(root: Path, config: dict) -> tuple[list, list[str]]:
+    """Training drives (opened) and validation drive names of a KITTI raw root.
+
+    ``data.drives`` names the training drives (default: every drive with both cameras except the
+    validation ones); ``data.val_sequences`` the validation drives, scored against their oxts.
+    """
+    data = config["data"]
+    cameras = tuple(data["cameras"])
+    val = [drive_name(d) for d in data["val_sequences"] or []]
+    names = [drive_name(d) for d in data["drives"]] if data.get("drives") else [
+        d for d in find_drives(root, cameras) if d not in val]
+    for name in val:
+        if not (root / name).is_dir():
+            raise DataError(f"{root / name}: validation drive folder not found (data.val_sequences)")
+    return open_drives(root, names, cameras), val
 
 
 def reference_camera(cameras):
@@ -203,12 +227,18 @@ class Trainer:
         if not data["root"]:
             raise ConfigError("data.root is not set (give --data DIR)")
         self.root = Path(data["root"])
+        cameras = tuple(data["cameras"])
         if data.get("split"):  # configs of runs from before data.split have no such key
             from undeepvo.data.kitti_raw import split_sequences
 
-            self.train_sequences = split_sequences(self.root, data["split"], "train", tuple(data["cameras"]))
+            self.train_sequences = split_sequences(self.root, data["split"], "train", cameras)
             self.val_sequences = list(data["val_sequences"] or [])
+        elif is_raw_root(self.root):
+            self.train_sequences, self.val_sequences = resolve_drives(self.root, self.config)
         else:
+            if data.get("drives"):
+                raise ConfigError(f"data.drives names KITTI raw drives, but {self.root} is not a raw root "
+                                  "(DATE/calib_cam_to_cam.txt and DATE/DATE_drive_NNNN_sync/ folders)")
             self.train_sequences, self.val_sequences = resolve_sequences(self.root, self.config)
         self.dataset = StereoPairDataset(
             self.root,
@@ -222,7 +252,10 @@ class Trainer:
             flip_prob=data["flip_prob"],
             cache=data["cache"],
             seed=self.tcfg["seed"],
-            cameras=tuple(data["cameras"]),
+            cameras=cameras,
+            static_threshold=data["static_threshold"],
+            static_keep=data["static_keep"],
+            mask_bottom=data["mask_bottom"],
         )
         self.sampler = ResumableDistributedSampler(
             self.dataset, num_replicas=self.dist.world_size, rank=self.dist.rank, seed=self.tcfg["seed"]
@@ -287,8 +320,28 @@ class Trainer:
             torch.cuda.set_rng_state_all(rng["cuda"])
 
     def _initialise_from(self, path: Path) -> None:
-        """Start from the weights of another run (fine-tuning): networks only, a fresh optimizer."""
-        load_model_state(load_checkpoint(path), self.model.depth_net, self.model.pose_net, path)
+        """Start from the weights of another run (fine-tuning): networks only, a fresh optimizer.
+
+        At another input size than the checkpoint's, the depth network (fully convolutional) and
+        the pose network's convolutions carry over; the pose network's first fully connected
+        layers, whose input is the size of its last feature map, start afresh, and a warning says so.
+        """
+        payload = load_checkpoint(path)
+        stored = complete_config(payload["config"])["data"]["size"]
+        size = self.config["data"]["size"]
+        if list(stored) == list(size):
+            load_model_state(payload, self.model.depth_net, self.model.pose_net, path)
+            return
+        restarted = load_resized_model_state(payload, self.model.depth_net, self.model.pose_net, path)
+        if self.dist.is_main:
+            warnings.warn(
+                f"train.init_from {path} was trained at {stored[0]}x{stored[1]}, this run at {size[0]}x{size[1]} "
+                f"(data.size): the depth network and the pose network's convolutions are loaded, the pose network's "
+                f"{', '.join(restarted)} (built for the input size) start afresh. Set data.size={json.dumps(list(stored))} "
+                "to keep them.",
+                RuntimeWarning,
+                stacklevel=2,
+            )
 
     # -- checkpoints -----------------------------------------------------------------------
 

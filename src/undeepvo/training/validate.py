@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from undeepvo.data.kitti import KittiSequence
+from undeepvo.data.kitti_raw import open_split_sequence
 from undeepvo.evaluation.depth import evaluate_depth_predictions
 from undeepvo.evaluation.odometry import evaluate_odometry, rotation_angle
 from undeepvo.evaluation.turns import turn_summary
@@ -109,7 +110,8 @@ def validate_sequences(depth_net, pose_net, root, sequences, train_camera: Camer
     gt_depths, pred_depths, gt_rel, pred_rel = [], [], [], []
     gt_traj, est_traj, frames = {}, {}, 0
     for name in sequences:
-        seq = KittiSequence(root, name, cameras=cameras, require_right=False)
+        # "DATE/DATE_drive_NNNN_sync": a KITTI raw drive, whose GT poses come from its oxts.
+        seq = open_split_sequence(root, name, cameras, require_right=False)
         n_depth = len(seq) if not max_frames else min(len(seq), max_frames)
         n_pose = len(seq) if not pose_frames else min(len(seq), pose_frames)
         images = _load_frames(seq, max(n_depth, n_pose), engine.size, cache)
