@@ -121,10 +121,9 @@ def train_rows(paths: Paths, args, log: list[dict]) -> dict:
         cli_step(["train", "--data", paths.synth, "--preset", "cpu", "--out", paths.run("a"), "--overwrite",
                   "--minutes", args.minutes_synthetic, "--no-progress", *seed], log)
         checkpoints["a"] = paths.checkpoint("a")
-    # The synthetic run's sequence names mean nothing on a raw root: its drives are found there.
-    raw_sets = ["--set", "data.train_sequences=null", "--set", "data.val_sequences=null"]
+    # On the raw root, the synthetic run's sequence names are dropped and the drives are found there.
     cli_step(["train", "--finetune", checkpoints["a"], "--data", paths.raw, "--out", paths.run("b"), "--overwrite",
-              "--minutes", args.minutes_finetune, "--no-progress", *raw_sets, *seed], log)
+              "--minutes", args.minutes_finetune, "--no-progress", *seed], log)
     cli_step(["train", "--data", paths.raw, "--preset", "cpu", "--out", paths.run("c"), "--overwrite",
               "--minutes", args.minutes_scratch, "--no-progress", *seed], log)
     checkpoints["b"], checkpoints["c"] = paths.checkpoint("b"), paths.checkpoint("c")
@@ -171,7 +170,7 @@ def markdown(result: dict) -> str:
     """The results table, the targets of row (b), and how the run went."""
     head = ("| row | velodyne Abs Rel | Sq Rel | RMSE | δ<1.25 | annotated Abs Rel | Sq Rel | RMSE | δ<1.25 "
             "| refined end point (% of path) | heading (°) | Sim(3) scale | network end point (%) | heading (°) | Sim(3) scale |")
-    lines = [head, "|" + "---|" * 16]
+    lines = [head, "|" + "---|" * 15]
     for row in result["rows"]:
         cells = [ROWS[row["row"]]]
         for depth in ("depth_velodyne", "depth_annotated"):

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -243,6 +244,22 @@ def test_a_raw_drive_has_the_gt_poses_of_its_oxts():
     assert drive.poses is drive.poses  # read once
 
 
+def test_real_stereo_pairs_of_a_raw_drive_load_for_training():
+    root = require(DRIVE_0001)
+    drive = RawDrive(root, DRIVE_0001_NAME)
+    assert len(drive) == 108 and (drive.width, drive.height) == (1242, 375)
+    # The colour pair: P_rect_03 against P_rect_02 (the grey pair, P_rect_01, has 0.5372 m).
+    assert drive.baseline == pytest.approx(0.5327, abs=1e-4) and drive.camera.fx == pytest.approx(721.5377)
+    left, right = drive.read_left(50), drive.read_right(50)
+    assert left.shape == right.shape == (375, 1242, 3) and not np.array_equal(left, right)
+    data = StereoPairDataset(root, [drive], size=(256, 80), augment=True, rotation_aug=False, seed=0)
+    # A moving car (0.56-1.32 m a frame): no pair is stationary, and the sync images have no border or bonnet.
+    assert not data.static_pairs.any() and data.motion_scores.min() > 3.0 and not data.has_masks
+    sample = data[3]
+    assert sample["left_k"].shape == (3, 80, 256) and float(sample["baseline"]) == pytest.approx(0.5327, abs=1e-4)
+    assert float(sample["K"][0, 0]) == pytest.approx(721.5377 * 256 / 1242, rel=1e-6)
+
+
 def test_validation_on_a_real_raw_drive_scores_its_oxts_trajectory(tmp_path):
     from undeepvo.training.validate import validate_sequences
     from undeepvo.models import build_models
@@ -282,3 +299,19 @@ def test_init_from_at_another_size_loads_what_fits_and_says_so(tmp_path):
     assert torch.equal(pose["encoder.0.0.weight"], source["pose"]["encoder.0.0.weight"])
     summary = json.loads(json.dumps(train(config, tmp_path / "c", steps=1, progress=False)))
     assert summary["step"] == 1
+
+
+def test_finetuning_on_another_dataset_drops_the_old_datasets_sequence_names(raw_root, tmp_path):
+    from undeepvo.training.trainer import finetune_config
+
+    data = make_tiny_kitti(tmp_path / "data", frames=6)
+    config = resolve_config("cpu", overrides=["data.size=[64, 32]", "model.width=0.125", "train.batch_size=2",
+                                              "train.threads=1", f'data.root="{data}"', 'data.train_sequences=["00"]',
+                                              'data.val_sequences=["01"]'])
+    ckpt = train(config, tmp_path / "a", steps=1, progress=False)["checkpoint"]
+    same = finetune_config(ckpt, data_root=data)
+    assert same["data"]["train_sequences"] == ["00"] and same["data"]["val_sequences"] == ["01"]
+    other = finetune_config(ckpt, data_root=raw_root, overrides=["data.static_threshold=0"])
+    assert other["data"]["train_sequences"] is None and other["data"]["val_sequences"] is None
+    assert other["data"]["root"] == str(raw_root.resolve()) and other["train"]["init_from"] == str(Path(ckpt).resolve())
+    assert train(other, tmp_path / "b", steps=1, progress=False)["step"] == 1  # on the raw root's drives

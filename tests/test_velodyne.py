@@ -303,3 +303,42 @@ def test_eval_depth_split_on_the_world_drive(world_drive, tiny_checkpoint, tmp_p
     result = json.loads(out.read_text())
     assert result["num_images"] == 2 and result["crop"] == "garg" and result["valid_pixels"] > 1000
     assert all(np.isfinite(v) for v in result["metrics"].values())
+
+
+# ---------------------------------------------------------------------------------------------
+# Real scans (../shared/data/real, when present)
+# ---------------------------------------------------------------------------------------------
+
+REAL_VELODYNE = KITTI.parent / "real" / "kitti_raw_2011_09_26_velodyne_6_frames_SFND"
+REAL_VELODYNE_DRIVE = "2011_09_26/2011_09_26_drive_unknown_sync"
+
+
+def test_a_real_scan_projects_into_its_image_at_road_scene_depths():
+    root = require(REAL_VELODYNE)
+    calib = read_raw_calib(root / "2011_09_26")
+    drive = root / REAL_VELODYNE_DRIVE
+    scan_points = np.fromfile(drive / "velodyne_points" / "data" / "0000000030.bin", dtype=np.float32).reshape(-1, 4)
+    assert 100_000 < len(scan_points) < 130_000  # an HDL-64E turn
+    for convention in ("eigen", "exact"):
+        depth = velodyne_depth(calib, scan_points, 2, convention)
+        assert depth.shape == (375, 1242)  # S_rect_02
+        valid = depth[depth > 0]
+        assert 15_000 < len(valid) < 20_000  # about 15 % of the scan is in front, inside the image
+        assert 2.5 < valid.min() < 4.0 and 70 < valid.max() < 81  # the nearest truck side, the far street
+    # The lidar sees the truck on the right of frame 30 at a few metres: the right third of the image
+    # is nearer than the left (the van at ~8 m), a fact of this frame, not of the projection.
+    exact = velodyne_depth(calib, scan_points, 2, "exact")
+    right, left = exact[:, 900:], exact[:, :300]
+    assert np.median(right[right > 0]) < np.median(left[left > 0])
+
+
+def test_eval_depth_on_the_real_velodyne_frames_end_to_end(tiny_checkpoint, tmp_path, capsys):
+    root = require(REAL_VELODYNE)
+    listed = tmp_path / "velodyne.txt"
+    listed.write_text("".join(f"{REAL_VELODYNE_DRIVE} {k:010d} l\n" for k in (0, 15, 30, 45, 60, 75)))
+    out = tmp_path / "velodyne.json"
+    assert main(["eval", "depth", "--split", str(listed), "--data", str(root), "--checkpoint", str(tiny_checkpoint),
+                 "--crop", "garg", "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert result["num_images"] == 6 and result["crop"] == "garg" and not result["scaling"]["median_scaling"]
+    assert result["valid_pixels"] > 6 * 10_000 and np.isfinite(result["metrics"]["abs_rel"])

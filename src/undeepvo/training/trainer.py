@@ -582,12 +582,21 @@ def _open_writer(path: Path):
     return SummaryWriter(str(path))
 
 
+# What names a run's training and validation data: it belongs to the run's dataset, not to its networks.
+DATA_SELECTION = ("train_sequences", "val_sequences", "split", "drives")
+
+
 def finetune_config(checkpoint, config_file=None, overrides=(), data_root=None) -> dict:
     """The config of a fine-tuning run (the paper's last stage): ``checkpoint``'s stored config with
     ``config_file`` and ``overrides`` on top, and ``train.init_from`` set to the checkpoint, whose
     networks then start the run (with a fresh optimizer and schedule). ``data_root``: the dataset,
-    if not the checkpoint's own."""
+    if not the checkpoint's own; on another dataset the checkpoint's choice of sequences, split and
+    drives (:data:`DATA_SELECTION`) is dropped, since its names mean nothing there (e.g. a synthetic
+    run's "00".."03" on a KITTI raw root)."""
     base = complete_config(load_checkpoint(checkpoint)["config"])
+    stored_root = base["data"]["root"]
+    if data_root is not None and (stored_root is None or Path(stored_root).resolve() != Path(data_root).resolve()):
+        base["data"].update(dict.fromkeys(DATA_SELECTION))
     extra = [f"train.init_from={json.dumps(str(Path(checkpoint).resolve()))}"]
     if data_root is not None:
         extra.append(f"data.root={json.dumps(str(Path(data_root).resolve()))}")
