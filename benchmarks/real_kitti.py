@@ -22,7 +22,8 @@ into ``RK/real_kitti.md``):
      and the Sim(3) scale (:func:`undeepvo.evaluation.odometry.end_point_errors`);
 4. ``RK/real_kitti.json`` and ``RK/real_kitti.md`` (the table, the targets, the commands and timings).
 
-Budget: about 40 minutes on 2 CPU cores with the default minutes (synthetic 13, fine-tune 10, scratch 10).
+Budget: 35 minutes on 2 CPU cores with the default minutes (synthetic 13, fine-tune 10, scratch 10),
+compiled (2026-12-25, Zen 5: see docs/kitti.md).
 """
 
 from __future__ import annotations
@@ -36,8 +37,6 @@ import sys
 import time
 from datetime import date
 from pathlib import Path
-
-import numpy as np
 
 from undeepvo.cli import main as cli
 from undeepvo.data.kitti import read_poses
@@ -101,7 +100,9 @@ def cli_step(argv: list[str], log: list[dict]) -> float:
 
 def annotated_images_are_drive_0001(paths: Paths) -> bool:
     """Whether the annotated frames' images are drive 0001's own frames (byte for byte)."""
-    digest = lambda p: hashlib.sha256(p.read_bytes()).hexdigest()  # noqa: E731
+    def digest(path: Path) -> str:
+        return hashlib.sha256(path.read_bytes()).hexdigest()
+
     return all(digest(paths.annotated / "rgb" / f"{name}.png") == digest(paths.drive / "image_02" / "data" / f"{name}.png")
                for name in ANNOTATED_FRAMES)
 

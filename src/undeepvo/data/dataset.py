@@ -268,6 +268,10 @@ class StereoPairDataset(Dataset):
         self.has_masks = any(not (m == 1).all() for pair in self.masks for m in pair)
         self._mask_tensors = [tuple(torch.from_numpy(m)[None] for m in pair) for pair in self.masks]
         self._sample_pairs = np.arange(len(self.pair_frame))
+        # What sampling reads of every pair, measured in one pass over the images (each decoded once
+        # when the images are not cached).
+        self._measure_pairs(*(name for name, wanted in (("motion", self.static_threshold > 0),
+                                                         ("turn", self.rotation_aug)) if self.augment and wanted))
         #: Unique pairs found stationary, and those of them left out (training only; see thin_stationary).
         self.static_pairs = np.zeros(len(self.pair_frame), dtype=bool)
         self.dropped_pairs = np.zeros(len(self.pair_frame), dtype=bool)
@@ -316,7 +320,7 @@ class StereoPairDataset(Dataset):
         Positive: content moves right from ``k`` to ``k+1`` (a left turn); ``shift ~= -fx * tan(yaw)``.
         """
         if self._turn_shifts is None:
-            self._turn_shifts = self._measure_turn_shifts()
+            self._measure_pairs("turn")
         return self._turn_shifts
 
     @property
@@ -334,7 +338,7 @@ class StereoPairDataset(Dataset):
     def motion_scores(self) -> np.ndarray:
         """``(P,)`` float64 :func:`motion_score` (0-255) of the left images of every unique pair."""
         if self._motion_scores is None:
-            self._motion_scores = self._measure_pairs(lambda s, a, b: motion_score(a, b))
+            self._measure_pairs("motion")
         return self._motion_scores
 
     @property
@@ -454,21 +458,26 @@ class StereoPairDataset(Dataset):
         return tuple(camera_mask(np.stack([self._image(s, int(i), side) for i in frames]), self.mask_bottom)
                      for side in ("left", "right"))
 
-    def _measure_pairs(self, measure) -> np.ndarray:
-        """``(P,)`` float64 ``measure(s, image_k, image_k1)`` of the left images of every unique pair."""
-        values = np.zeros(len(self.pair_frame), dtype=np.float64)
-        last = (None, None, None)  # (sequence, frame, image): consecutive pairs share a frame
-        for pair, (s, k) in enumerate(zip(self.pair_sequence.tolist(), self.pair_frame.tolist())):
-            previous = last[2] if last[:2] == (s, k) else self._image(s, k, "left")
-            current = self._image(s, k + 1, "left")
-            values[pair] = measure(s, previous, current)
-            last = (s, k + 1, current)
-        return values
+    def _measure_pairs(self, *names: str) -> None:
+        """Fill :attr:`turn_shifts` (``"turn"``) and :attr:`motion_scores` (``"motion"``): ``(P,)`` float64
+        each, from the left images of every unique pair, in one pass over the images."""
+        if not names:
+            return
 
-    def _measure_turn_shifts(self) -> np.ndarray:
-        """Signed shift (network px) between the left images of every unique pair; see :func:`turn_shift`."""
         def shift(s, previous, current):
             max_shift = math.ceil(self.cameras[s].fx * math.tan(math.radians(MAX_YAW_SEARCH_DEG)))
             return turn_shift(previous, current, max_shift, TURN_ANALYSIS_WIDTH)
 
-        return self._measure_pairs(shift)
+        measures = {"turn": shift, "motion": lambda s, previous, current: motion_score(previous, current)}
+        values = {name: np.zeros(len(self.pair_frame), dtype=np.float64) for name in names}
+        last = (None, None, None)  # (sequence, frame, image): consecutive pairs share a frame
+        for pair, (s, k) in enumerate(zip(self.pair_sequence.tolist(), self.pair_frame.tolist())):
+            previous = last[2] if last[:2] == (s, k) else self._image(s, k, "left")
+            current = self._image(s, k + 1, "left")
+            for name in names:
+                values[name][pair] = measures[name](s, previous, current)
+            last = (s, k + 1, current)
+        if "turn" in values:
+            self._turn_shifts = values["turn"]
+        if "motion" in values:
+            self._motion_scores = values["motion"]

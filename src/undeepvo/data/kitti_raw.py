@@ -32,12 +32,14 @@ from pathlib import Path
 import numpy as np
 
 from undeepvo.data.kitti import KittiCalib, KittiSequence, _atomic_write_text, _parse_floats, _read_lines, image_size
+from undeepvo.data.kitti import read_calib
 from undeepvo.data.kitti import list_images, read_depth_png
 from undeepvo.errors import DataError, where
 
 RAW_CAMERAS = (0, 1, 2, 3)
 SPLIT_PARTS = ("train", "val", "test")
 FRAME_DIGITS = 10  # raw frame files are 0000000000.png / .bin
+RAW_CALIB_NAME = "calib_cam_to_cam.txt"  # a date's camera calibration
 VELODYNE_POINT_BYTES = 16  # float32 x, y, z, reflectance
 
 
@@ -207,6 +209,34 @@ def read_raw_calib(date_dir) -> RawCalib:
     cameras = read_cam_to_cam(cam_path)
     T_cam0_velo = read_velo_to_cam(velo_path) if velo_path.is_file() else None
     return RawCalib(cameras=cameras, T_cam0_velo=T_cam0_velo, path=str(cam_path))
+
+
+def read_camera_calib(path, camera_index: int) -> tuple[KittiCalib, str]:
+    """A KITTI calib file with a row for camera ``camera_index``, and that row's name.
+
+    ``calib_cam_to_cam.txt`` (KITTI raw) is read with
+    :func:`read_raw_calib` (its folder's files) as ``P_rect_0i -> Pi``;
+    any other name as an odometry ``calib.txt`` (:func:`~undeepvo.data.kitti.read_calib`).
+
+    Returns:
+        ``(calib, row)``: ``calib.P[f"P{camera_index}"]`` is the camera's ``(3, 4)`` rectified projection;
+        ``row`` is its name in the file (``"P_rect_02"`` or ``"P2"``).
+
+    Raises:
+        DataError: naming the file and the row it lacks, or a malformed line.
+    """
+    path = Path(path)
+    if path.name == RAW_CALIB_NAME:
+        row = f"P_rect_0{camera_index}"
+        raw = read_raw_calib(path.parent)
+        if camera_index not in raw.cameras or raw.cameras[camera_index].P_rect is None:
+            raise DataError(f"{path}: no {row} line (camera {camera_index}'s rectified projection)")
+        return raw.rectified(), row
+    row = f"P{camera_index}"
+    calib = read_calib(path)
+    if row not in calib.P:
+        raise DataError(f"{path}: no {row} line (camera {camera_index}'s projection)")
+    return calib, row
 
 
 # ---------------------------------------------------------------------------------------------

@@ -13,8 +13,8 @@ from pathlib import Path
 from undeepvo.data.kitti import read_image
 from undeepvo.errors import ConfigError, DataError
 from undeepvo.evaluation.depth import evaluate_depth_predictions, load_depth_frames
+from undeepvo.data.kitti_raw import read_camera_calib
 from undeepvo.inference.engine import InferenceEngine, images_to_tensor
-from undeepvo.inference.io import read_camera_calib
 
 
 def evaluate_checkpoint_depth(checkpoint, gt_dir, images_dir=None, calib_path=None, camera_index=None, **options) -> dict:

@@ -34,14 +34,12 @@ from PIL import Image
 
 from undeepvo.data.kitti import (
     IMAGE_SUFFIXES,
-    KittiCalib,
     image_size,
     list_images,
-    read_calib,
     read_image,
     read_times,
 )
-from undeepvo.data.kitti_raw import read_raw_calib, read_raw_timestamps_ns
+from undeepvo.data.kitti_raw import RAW_CALIB_NAME, read_camera_calib, read_raw_timestamps_ns
 from undeepvo.errors import ConfigError, DataError, where
 from undeepvo.geometry.camera import Camera
 from undeepvo.geometry.pose import quaternion_to_rotation, rotation_to_quaternion
@@ -54,7 +52,6 @@ VIDEO_HINT = 'pip install "undeepvo[video]" (imageio and imageio-ffmpeg, which s
 VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".avi", ".mkv", ".webm", ".mpg", ".mpeg", ".ts", ".mts", ".m2ts",
                   ".3gp", ".flv", ".wmv", ".ogv", ".gif", ".h264", ".264", ".hevc", ".h265")
 RAW_CAMERA_DIR = re.compile(r"image_0([0-3])")  # a raw drive's camera folder; odometry's are image_[0-3]
-RAW_CALIB_NAME = "calib_cam_to_cam.txt"
 GRAY_MODES = ("1", "L", "LA", "I", "I;16", "I;16L", "I;16B", "F")  # PIL modes with one colour channel
 GRAYSCALE_NOTE = ("grayscale images: the channel is repeated to RGB; the network was trained on colour images, "
                   "so expect poorer depth and poses than on colour")
@@ -389,35 +386,6 @@ class CameraSetup:
     intrinsics_from: str
     T_cam0_camera: np.ndarray | None = None
     calib_path: Path | None = None
-
-
-def read_camera_calib(path, camera_index: int) -> tuple[KittiCalib, str]:
-    """A KITTI calib file with a row for camera ``camera_index``, and that row's name.
-
-    ``calib_cam_to_cam.txt`` (KITTI raw) is read with
-    :func:`~undeepvo.data.kitti_raw.read_raw_calib` (its folder's files) as ``P_rect_0i -> Pi``;
-    any other name as an odometry ``calib.txt`` (:func:`~undeepvo.data.kitti.read_calib`).
-
-    Returns:
-        ``(calib, row)``: ``calib.P[f"P{camera_index}"]`` is the camera's ``(3, 4)`` rectified projection;
-        ``row`` is its name in the file (``"P_rect_02"`` or ``"P2"``).
-
-    Raises:
-        DataError: naming the file and the row it lacks, or a malformed line.
-    """
-    path = Path(path)
-    if path.name == RAW_CALIB_NAME:
-        row = f"P_rect_0{camera_index}"
-        raw = read_raw_calib(path.parent)
-        if camera_index not in raw.cameras or raw.cameras[camera_index].P_rect is None:
-            raise DataError(f"{path}: no {row} line (camera {camera_index}'s rectified projection, which --camera "
-                            f"{camera_index} needs)")
-        return raw.rectified(), row
-    row = f"P{camera_index}"
-    calib = read_calib(path)
-    if row not in calib.P:
-        raise DataError(f"{path}: no {row} line (camera {camera_index}'s projection, which --camera {camera_index} needs)")
-    return calib, row
 
 
 def resolve_camera(source: ImageSource, camera=None, calib=None, camera_index: int = 2) -> CameraSetup:

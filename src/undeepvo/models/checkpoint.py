@@ -156,14 +156,14 @@ def load_model_state(payload: dict, depth_net, pose_net, path) -> None:
 
 
 def load_resized_model_state(payload: dict, depth_net, pose_net, path) -> list[str]:
-    """Load a checkpoint's weights into networks built for another input size.
+    """Load a checkpoint's weights into networks built for its input size or another one.
 
     The depth network is fully convolutional and loads as it is. Of the pose network, every
     tensor whose shape still matches is loaded; the others (the first fully connected layer of
     each head, whose input is the flattened last feature map) keep their fresh initialisation.
 
     Returns:
-        The names of the pose network's parameters that were not loaded.
+        The names of the pose network's parameters that were not loaded (none at the same size).
 
     Raises:
         CheckpointError: anything else differs (another width, norm or layout).

@@ -327,13 +327,9 @@ class Trainer:
         layers, whose input is the size of its last feature map, start afresh, and a warning says so.
         """
         payload = load_checkpoint(path)
-        stored = complete_config(payload["config"])["data"]["size"]
-        size = self.config["data"]["size"]
-        if list(stored) == list(size):
-            load_model_state(payload, self.model.depth_net, self.model.pose_net, path)
-            return
         restarted = load_resized_model_state(payload, self.model.depth_net, self.model.pose_net, path)
-        if self.dist.is_main:
+        if restarted and self.dist.is_main:
+            stored, size = complete_config(payload["config"])["data"]["size"], self.config["data"]["size"]
             warnings.warn(
                 f"train.init_from {path} was trained at {stored[0]}x{stored[1]}, this run at {size[0]}x{size[1]} "
                 f"(data.size): the depth network and the pose network's convolutions are loaded, the pose network's "
