@@ -112,6 +112,17 @@ def test_quick_bench_cli_writes_the_documented_json(tmp_path, capsys):
     assert_model_report(comparison, batch=2)
     # More channels cost more FLOPs: the counter really counts the convolutions.
     assert comparison["gflop_per_frame"]["depth"] > 10 * result["gflop_per_frame"]["depth"]
+    # What users run: every back end, networks included; refined_hz is the default back end's.
+    from undeepvo.inference.backends import BACKENDS, DEFAULT_BACKEND
+
+    assert set(result["backends"]) == set(BACKENDS) and result["default_backend"] == DEFAULT_BACKEND
+    assert result["refined_hz"] == result["backends"][DEFAULT_BACKEND]["hz"]
+    for rates in result["backends"].values():
+        assert positive_finite(rates["hz"]) and rates["frames"] == result["frames"] - result["warmup"]
+        assert rates["ms_per_frame"] == pytest.approx(1e3 / rates["hz"])
+    # The back ends do work on top of the networks: the network alone is the fastest path.
+    assert result["backends"]["none"]["hz"] > result["backends"]["pair"]["hz"]
+    assert "infer as users run it" in printed and "refined_hz" in printed
 
 
 def test_bench_of_a_checkpoint_uses_its_model(tiny_checkpoint):

@@ -135,5 +135,8 @@ def test_stages_train_on_the_demo_split_and_eval_the_files_the_report_reads():
     assert any("demo_out/eval/odom_09.json" in a and "demo_out/infer/09/poses.txt" in a for a in odom)
     assert any("demo_out/eval/odom_09_network.json" in a and "demo_out/infer/09_network/poses.txt" in a for a in odom)
     infer = {s.argv[s.argv.index("--out") + 1]: s.argv for s in opts.stages() if s.kind == "infer"}
-    # Explicit both ways: infer refines by default, so the network-alone stage must say --no-refine.
-    assert "--refine" in infer["demo_out/infer/09"] and "--no-refine" in infer["demo_out/infer/09_network"]
+    # Explicit both ways: the network-alone stage must say so, whatever infer's default.
+    backend = infer["demo_out/infer/09"].index("--backend")
+    assert infer["demo_out/infer/09"][backend + 1] == DemoOptions().backend != "none"
+    network = infer["demo_out/infer/09_network"]
+    assert network[network.index("--backend") + 1] == "none"

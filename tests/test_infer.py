@@ -102,8 +102,8 @@ def engine(checkpoint) -> InferenceEngine:
 def test_kitti_sequence_writes_every_output_in_cam0_convention(tmp_path, checkpoint, engine):
     seq = make_kitti_sequence(tmp_path / "kitti", count=6)
     out = tmp_path / "out"
-    # refine=False: compared below with the streaming network path (Odometry's default, no refinement).
-    summary = run_sequence(seq, checkpoint, out, batch=4, progress=False, refine=False)  # 2 batches: a boundary pair
+    # backend="none": compared below with the streaming network path (Odometry's default, no refinement).
+    summary = run_sequence(seq, checkpoint, out, batch=4, progress=False, backend="none")  # 2 batches: a boundary pair
 
     poses = read_poses(out / "poses.txt")
     assert poses.shape == (6, 4, 4)
@@ -148,7 +148,7 @@ def test_streaming_equals_batch_on_an_image_folder(tmp_path, engine):
     images = panning_frames(7, seed=3)
     folder = write_folder(tmp_path / "frames", images)
     out = tmp_path / "out"
-    summary = run_sequence(folder, engine, out, INTRINSICS, batch=3, depth_size="network", progress=False, refine=False)
+    summary = run_sequence(folder, engine, out, INTRINSICS, batch=3, depth_size="network", progress=False, backend="none")
     assert summary["pose_frame"] == "camera" and summary["T_cam0_camera"] is None and not summary["pose_refinement"]
 
     stepped, depths = stream(engine, parse_intrinsics(INTRINSICS, *NATIVE), images)

@@ -117,6 +117,27 @@ def test_infer_refine_writes_refined_poses(tiny_checkpoint, tiny_kitti, tmp_path
     assert not np.allclose(a, b)  # refinement changed the untrained network's poses
 
 
+@pytest.mark.parametrize("flags, backend", [(["--backend", "none"], "none"), (["--refine"], "pair"),
+                                            (["--backend", "pair"], "pair"), (["--backend", "window"], "window")])
+def test_infer_backend_flags_name_the_backend_in_infer_json(tiny_checkpoint, tiny_kitti, tmp_path, flags, backend):
+    from undeepvo.cli import main as cli
+
+    out = tmp_path / "out"
+    assert cli(["infer", str(tiny_kitti / "sequences" / "00"), "--checkpoint", str(tiny_checkpoint), "--out", str(out),
+                "--no-progress", "--no-depth", *flags]) == 0
+    info = json.loads((out / "infer.json").read_text())
+    assert info["backend"] == backend and info["pose_refinement"] is (backend != "none")
+
+
+def test_infer_refuses_two_backend_flags(tiny_checkpoint, tiny_kitti, tmp_path, capsys):
+    from undeepvo.cli import main as cli
+
+    with pytest.raises(SystemExit):
+        cli(["infer", str(tiny_kitti / "sequences" / "00"), "--checkpoint", str(tiny_checkpoint), "--out", str(tmp_path / "o"),
+             "--no-refine", "--backend", "window"])
+    assert "not allowed with" in capsys.readouterr().err
+
+
 def _blur(x):
     k = torch.tensor([1.0, 4.0, 6.0, 4.0, 1.0])
     k = (k[:, None] * k[None]) / 256
@@ -198,3 +219,40 @@ def test_refined_engine_computes_each_frames_depth_once_when_streaming(turning_p
     for i in range(1, len(frames_all)):  # the same pose as from an engine that saw nothing before
         fresh = RefinedEngine(StubEngine()).relative_poses(frames_all[i - 1 : i], frames_all[i : i + 1], camera)[0]
         np.testing.assert_allclose(poses[i - 1], fresh, rtol=0, atol=1e-9)
+
+
+def _render_segment(sequence: str, first: int, last: int):
+    """Frames ``first..last`` of a synthetic sequence at 256x80, each rendered at its own time
+    (so moving cars move), with exact depth and the GT pose vectors of ``T_k_k1``."""
+    from undeepvo.synth.render import render_views
+    from undeepvo.synth.world import FRAME_RATE_HZ, build_world
+
+    world, route = build_world(seed=0, sequence=sequence, frames=300)
+    T = route.T_world_cam0[first : last + 1]
+    W, H = 256, 80
+    camera = Camera(0.58 * W, 0.58 * W, (W - 1) / 2, (H - 1) / 2, W, H)
+    views = [render_views(world, T[i], camera, time=(first + i) / FRAME_RATE_HZ) for i in range(len(T))]
+    rgb, depth = torch.cat([v[0] for v in views]), torch.cat([v[1] for v in views])
+    depth = torch.where(torch.isfinite(depth), depth, torch.full_like(depth, SKY_DEPTH_M))[:, None].float()
+    gt = matrix_to_pose_vec(torch.from_numpy(np.linalg.inv(T[:-1]) @ T[1:])).float()
+    return rgb.permute(0, 3, 1, 2).float(), depth, camera.K_tensor()[None].expand(len(gt), 3, 3), gt
+
+
+@pytest.mark.parametrize("segment", [("00", 225, 247), ("03", 271, 285)], ids=["parked_cars", "moving_car"])
+def test_refinement_from_the_truth_has_no_heading_drift_beside_near_and_moving_cars(segment):
+    """The heading drift of the refined trajectories came from two places, both measured here with
+    exact depth and poses: the background next to a near parked car, which the car covers in the
+    other frame (sequence 00, 22 pairs), and a car that moves (sequence 03, 14 pairs). Both pull
+    the yaw the same way for many frames. The occlusion test and the outlier cut take them out."""
+    image, depth, K, gt = _render_segment(*segment)
+    args = (image[:-1], image[1:], depth[:-1], K, gt)
+
+    def yaw_error_sum(settings):
+        pose = refine_pose(*args, settings, depth[1:])
+        return float(torch.rad2deg((pose[:, 4] - gt[:, 4]).sum()))
+
+    drift = yaw_error_sum(RefineSettings())
+    assert abs(drift) < 0.3, f"{drift:.3f} deg of heading over {len(gt)} pairs"
+    # The control: without the two, the same frames drift by 1 deg or more (-1.1 and -3.4 when
+    # this test was written), so the bound above is one that the old refinement fails.
+    assert abs(yaw_error_sum(RefineSettings(occlusion=None, outlier_sigmas=None))) > 0.8

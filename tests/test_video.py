@@ -71,23 +71,23 @@ def test_h264_video_gives_the_poses_of_its_frames_within_the_codec_error(tmp_pat
 
     source = open_source(clip)
     assert source.kind == "video" and len(source) == 12 and source.size == NATIVE and source.fps == 10.0
-    # The network path alone (refine=False): refinement fits the pixels, so it would pass the codec's
+    # The network path alone (backend="none"): refinement fits the pixels, so it would pass the codec's
     # noise into the poses, and this test is about reading the video, not about refinement.
-    from_video = run_sequence(clip, engine, tmp_path / "video", INTRINSICS, progress=False, refine=False)
+    from_video = run_sequence(clip, engine, tmp_path / "video", INTRINSICS, progress=False, backend="none")
     assert from_video["frames"] == 12 and "video" in from_video["timestamps_from"]
     np.testing.assert_allclose(read_tum(tmp_path / "video" / "poses_tum.txt")[0], np.arange(12) / 10.0)
     video_poses = read_poses(tmp_path / "video" / "poses.txt")
 
     # 1. The reading path adds nothing: the decoded frames, saved as PNGs, give the same poses.
     decoded_folder = write_folder(tmp_path / "decoded", list(decoded))
-    run_sequence(decoded_folder, engine, tmp_path / "dec", INTRINSICS, progress=False, refine=False)
+    run_sequence(decoded_folder, engine, tmp_path / "dec", INTRINSICS, progress=False, backend="none")
     np.testing.assert_allclose(video_poses, read_poses(tmp_path / "dec" / "poses.txt"), atol=1e-9)
 
     # 2. Against the original frames only the codec's error remains: under 1% of a step, and
     #    well below what another order of the same frames (reversed) changes (so the comparison
     #    can tell frames apart, even with these random networks).
-    run_sequence(write_folder(tmp_path / "png", frames), engine, tmp_path / "png_out", INTRINSICS, progress=False, refine=False)
-    run_sequence(write_folder(tmp_path / "rev", frames[::-1]), engine, tmp_path / "rev_out", INTRINSICS, progress=False, refine=False)
+    run_sequence(write_folder(tmp_path / "png", frames), engine, tmp_path / "png_out", INTRINSICS, progress=False, backend="none")
+    run_sequence(write_folder(tmp_path / "rev", frames[::-1]), engine, tmp_path / "rev_out", INTRINSICS, progress=False, backend="none")
     png_poses = read_poses(tmp_path / "png_out" / "poses.txt")
     reversed_poses = read_poses(tmp_path / "rev_out" / "poses.txt")
     codec_t, codec_r = motion_difference(png_poses, video_poses)

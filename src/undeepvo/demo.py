@@ -24,6 +24,7 @@ from pathlib import Path
 
 from undeepvo.config import DEFAULT_SIZE
 from undeepvo.errors import UndeepvoError
+from undeepvo.inference.backends import DEFAULT_BACKEND
 
 
 @dataclass(frozen=True)
@@ -54,9 +55,9 @@ class DemoOptions:
     overrides: list = field(default_factory=list)
     progress: bool = True
     video: bool = True  # the held-out sequence as image | depth | top view (needs the [video] extra)
-    # Refine each pose photometrically on the predicted depth (undeepvo infer --refine). The
-    # pose network's own trajectory is scored too (infer/NN_network, eval/odom_NN_network.json).
-    refine: bool = True
+    # The pose back end of infer (docs/backends.md). With one other than "none", the pose
+    # network's own trajectory is scored too (infer/NN_network, eval/odom_NN_network.json).
+    backend: str = DEFAULT_BACKEND
 
     def paths(self) -> dict[str, Path]:
         out = Path(self.out)
@@ -81,17 +82,17 @@ class DemoOptions:
         checkpoint = f"{run}/checkpoints/last.pt"
         for s in self.test_sequences:
             video = ("--video", f"{infer}/{s}/video.mp4") if self.video else ()
-            refine = ("--refine",) if self.refine else ("--no-refine",)
-            if self.refine:
+            backend = ("--backend", self.backend)
+            if self.backend != "none":
                 stages += [
                     Stage("infer", ("infer", f"{data}/sequences/{s}", "--checkpoint", checkpoint, "--out",
-                                    f"{infer}/{s}_network", "--no-depth", "--no-refine", *quiet)),
+                                    f"{infer}/{s}_network", "--no-depth", "--backend", "none", *quiet)),
                     Stage("eval", ("eval", "odom", "--gt", f"{data}/poses/{s}.txt", "--est", f"{infer}/{s}_network/poses.txt",
                                    "--json", f"{evaluation}/odom_{s}_network.json")),
                 ]
             stages += [
                 Stage("infer", ("infer", f"{data}/sequences/{s}", "--checkpoint", checkpoint, "--out", f"{infer}/{s}",
-                                *refine, *video, *quiet)),
+                                *backend, *video, *quiet)),
                 Stage("eval", ("eval", "odom", "--gt", f"{data}/poses/{s}.txt", "--est", f"{infer}/{s}/poses.txt",
                                "--json", f"{evaluation}/odom_{s}.json", "--plots", evaluation)),
                 Stage("eval", ("eval", "depth", "--gt", f"{data}/sequences/{s}/depth_2", "--pred", f"{infer}/{s}/depth",
@@ -158,9 +159,9 @@ def run_demo(opts: DemoOptions) -> dict:
         "synth": synth_info,
         "train": _read_json(run / "summary.json"),
         "odometry": {s: _odometry_row(odom[s], s) for s in seqs},
-        "pose_refinement": opts.refine,
+        "backend": opts.backend,
         "odometry_network": {s: _odometry_row(_read_json(out / "eval" / f"odom_{s}_network.json"), s) for s in seqs}
-        if opts.refine else None,
+        if opts.backend != "none" else None,
         "depth": {s: depth[s]["metrics"] for s in seqs},
         "video": {s: infer[s]["video"] for s in seqs},
         "timings_s": timings,
@@ -242,7 +243,7 @@ def summary_table(summary: dict) -> str:
         t_rel, r_rel = (float("nan") if v is None else v for v in (o["t_rel"], o["r_rel"]))
         lines.append(f"{s + '*':<6}{t_rel:>10.3f}{r_rel:>18.3f}{o['ate_se3']:>13.3f}{o['sim3_scale']:>12.4f}")
     if summary.get("odometry_network"):
-        lines.append("(poses refined at test time on the predicted depth; *: the pose network alone)")
+        lines.append(f"(poses of infer --backend {summary.get('backend', DEFAULT_BACKEND)}; *: the pose network alone)")
     lines.append("(depth: no scale alignment; t_rel/r_rel: KITTI devkit; sim3 scale = 1 means correct absolute scale)")
     return "\n".join(lines)
 

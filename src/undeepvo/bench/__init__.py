@@ -22,6 +22,9 @@ What is measured, for the networks at one input size (default 416x128, the paper
   runs batch-1 pose + depth), so the benchmark's own state does not inflate it. For ONNX Runtime
   the process imports only onnxruntime and NumPy, as a deployment would. The peak is read from
   ``/proc/self/status`` (VmHWM), not ``ru_maxrss``, which Linux inherits from the parent.
+* **What users run**: each pose back end's whole inference path (networks + back end, batch 1,
+  causal streaming, steady state) over a rendered synthetic drive, as ``backends`` and the
+  default back end's rate as ``refined_hz`` (:mod:`undeepvo.bench.backends`).
 * **Training**: samples/s of the trainer's own step (both networks, the complete loss, Adam) for
   the ``cpu`` and ``paper`` presets, eager against the fast (compiled) path in the same run, with
   their ratio and the compile time (:mod:`undeepvo.bench.training`).
@@ -42,6 +45,7 @@ from pathlib import Path
 
 import torch
 
+from undeepvo.bench.backends import bench_backends, synthetic_drive_camera
 from undeepvo.bench.inference import (
     AOTI_VARIANT, FAST_VARIANT, INT8_VARIANT, ONNX_VARIANT, TORCH_VARIANTS, bench_model, count_flops, int8_matmul_peak_gops, native_bf16,
 )
@@ -118,6 +122,16 @@ def _primary_model(preset: str, checkpoint, size):
     return depth_net, pose_net, config, {"preset": preset, "checkpoint": None}
 
 
+def _engine_of(depth_net, pose_net, checkpoint):
+    """The inference engine (fp32, as ``undeepvo infer`` runs by default) of the benchmarked networks:
+    the checkpoint's, or random weights with the synthetic drive's camera as the training camera."""
+    from undeepvo.inference.engine import InferenceEngine
+
+    if checkpoint is not None:
+        return InferenceEngine.from_checkpoint(checkpoint)
+    return InferenceEngine(depth_net, pose_net, synthetic_drive_camera(tuple(depth_net.size)))
+
+
 def _model_report(depth_net, pose_net, config: dict, source: dict, checkpoint, common: dict) -> dict:
     """:func:`bench_model` plus the model's description and the targets it meets."""
     report = bench_model(depth_net, pose_net, config=config, checkpoint=checkpoint, **common)
@@ -128,7 +142,8 @@ def _model_report(depth_net, pose_net, config: dict, source: dict, checkpoint, c
 
 def run_bench(preset: str = "paper", checkpoint=None, size=None, threads: int | None = None, quick: bool = False,
               batch: int = 8, compare: bool = True, train: bool = True, train_size=None, onnx: bool = True,
-              train_presets=TRAIN_PRESETS, train_fast: bool = True, log=lambda message: None) -> dict:
+              train_presets=TRAIN_PRESETS, train_fast: bool = True, backends: bool = True,
+              log=lambda message: None) -> dict:
     """The full benchmark (see the module docstring) as a JSON-ready dict.
 
     Args:
@@ -139,6 +154,8 @@ def run_bench(preset: str = "paper", checkpoint=None, size=None, threads: int | 
         compare: also benchmark the other preset's width at the same size (the width is a choice).
         train: measure training speed of ``train_presets`` (``train_size`` overrides their size), eager
             and, with ``train_fast``, the compiled path (``quick``: the cpu preset, eager only).
+        backends: time each pose back end's whole inference path (``refined_hz``; see
+            :mod:`undeepvo.bench.backends`).
 
     Sets torch's intra-op thread count for the process when ``threads`` is given.
     """
@@ -175,6 +192,9 @@ def run_bench(preset: str = "paper", checkpoint=None, size=None, threads: int | 
     common = dict(batch=batch, timing=timing, threads=threads, matmul_peaks=peaks, onnx=onnx, log=log)
     log(f"model: {source} width {config['model']['width']} at {size[0]}x{size[1]}")
     result = _model_report(depth_net, pose_net, config, source, checkpoint, common)
+    if backends:
+        engine = _engine_of(depth_net, pose_net, checkpoint)
+        result.update(bench_backends(engine, size, frames=12 if quick else 40, warmup=3 if quick else 8, log=log))
     result["matmul_peak_gflops"] = peaks["fp32"]
     result["matmul_peak_gflops_bf16"] = peaks["bf16"]
     result["matmul_peak_gops_int8"] = peaks.get("int8")

@@ -114,6 +114,14 @@ def training_line(preset: str, tr: dict) -> str:
     )
 
 
+def backends_line(result: dict) -> str:
+    """What users run (:mod:`undeepvo.bench.backends`): each back end's frames/s, networks included."""
+    rates = ", ".join(f"{name}{' (default)' if name == result['default_backend'] else ''} {fmt_number(r['hz'])} Hz "
+                      f"({fmt_number(r['ms_per_frame'], 1)} ms)" for name, r in result["backends"].items())
+    return (f"infer as users run it (fp32 networks + pose back end, batch 1, streaming, {result['frames'] - result['warmup']} "
+            f"frames of a synthetic drive after {result['warmup']} of warm-up): {rates}; refined_hz {fmt_number(result['refined_hz'])}")
+
+
 def format_bench_table(result: dict) -> str:
     """A readable summary of :func:`run_bench`'s result."""
     m = result["machine"]
@@ -127,6 +135,8 @@ def format_bench_table(result: dict) -> str:
         "",
     ]
     lines += _model_table(result, result["model"])
+    if result.get("backends"):
+        lines += ["", backends_line(result)]
     if "comparison" in result:
         lines += [""] + _model_table(result["comparison"], result["comparison"]["model"])
     for preset, tr in result.get("training", {}).items():

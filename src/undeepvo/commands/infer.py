@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 
+from undeepvo.inference.backends import BACKENDS, DEFAULT_BACKEND
 from undeepvo.utils.precision import PRECISIONS
 
 def add_parser(subparsers) -> None:
@@ -62,12 +63,15 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--batch", type=int, default=8, help="frames per network call (default 8)")
     parser.add_argument("--device", choices=("cpu", "cuda"), help="default: cuda when available")
     parser.add_argument("--precision", choices=PRECISIONS, default="fp32", help="network arithmetic (default fp32; fp16 needs a CUDA GPU)")
-    # On by default: on both training seeds of the acceptance runs, refinement gives t_rel 4.9-6.8 % where the
-    # pose network alone gives 10-31 % (README, Results); the network alone is the camera-rate option.
-    parser.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
-                        help="refine each pose by photometric alignment on the predicted depth (undeepvo.inference.refine), "
-                        "starting from the pose network's estimate (default). About 55 ms a frame on 2 CPU cores at "
-                        "256x80; --no-refine: the pose network alone, about 4x faster and far less accurate")
+    backends = parser.add_mutually_exclusive_group()
+    backends.add_argument("--backend", choices=BACKENDS, default=DEFAULT_BACKEND,
+                          help="pose back end (docs/backends.md): none = the pose network alone (fastest); "
+                          "pair = each frame pair refined by photometric alignment on the predicted depth; "
+                          f"window = a sliding window of keyframes optimised jointly (default: {DEFAULT_BACKEND})")
+    backends.add_argument("--no-refine", dest="backend", action="store_const", const="none",
+                          help="the same as --backend none (the older flag)")
+    backends.add_argument("--refine", dest="backend", action="store_const", const="pair",
+                          help="the same as --backend pair (the older flag)")
     parser.add_argument("--no-depth", action="store_true", help="odometry only: write no depth maps")
     parser.add_argument("--depth-size", choices=("input", "network"), default="input",
                         help="size of the written depth maps: the input images' (default; what eval depth compares to GT) or the network's")
@@ -87,7 +91,7 @@ def run(args) -> int:
         args.source, args.checkpoint, args.out, args.intrinsics, calib=args.calib, camera_index=args.camera,
         batch=args.batch, device=args.device, precision=args.precision, depth=not args.no_depth,
         depth_size=args.depth_size, max_frames=args.max_frames, fps=args.fps, progress=not args.no_progress,
-        video=args.video, refine=args.refine,
+        video=args.video, backend=args.backend,
     )
     rate = summary["frames_per_s"]
     for note in summary["notes"]:

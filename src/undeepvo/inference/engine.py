@@ -91,6 +91,39 @@ class Engine:
         return map(fn, items)
 
 
+class BackendEngine(Engine):
+    """A pose back end on top of a ``base`` engine (see :mod:`undeepvo.inference.backends`): its
+    networks, size, camera, device and precision are the base's, and so is its depth.
+
+    The depth of the frames of the last :meth:`pose_vectors` call is kept (``_last_depth``, set
+    by subclasses): inference asks for the depth of the same frames right after
+    (:func:`~undeepvo.inference.odometry.infer_frames`), which then needs no second network pass.
+    """
+
+    def __init__(self, base: Engine):
+        self.base = base
+        self.size = base.size
+        self.train_camera = base.train_camera
+        self.device = base.device
+        self.precision = base.precision
+        self.workers = base.workers
+        self.checkpoint_step = base.checkpoint_step
+        if hasattr(base, "config"):
+            self.config = base.config
+        self._last_depth: tuple[torch.Tensor, Camera | None, torch.Tensor] | None = None
+
+    def depth(self, frames, camera: Camera | None = None):
+        if self._last_depth is not None:
+            seen, seen_camera, depth = self._last_depth
+            n = len(frames)
+            if seen_camera == camera and n <= len(seen) and torch.equal(seen[-n:], frames):
+                return depth[-n:]
+        return self.base.depth(frames, camera)
+
+    def map_ordered(self, fn, items):
+        return self.base.map_ordered(fn, items)
+
+
 class InferenceEngine(Engine):
     """Depth and relative pose from images at the network resolution, with the PyTorch networks.
 

@@ -44,7 +44,7 @@ from undeepvo.utils.paths import (
     staged_folder,
 )
 from undeepvo.inference.engine import Engine, InferenceEngine, chain_poses, images_to_tensor
-from undeepvo.inference.refine import RefinedEngine
+from undeepvo.inference.backends import DEFAULT_BACKEND, backend_name, with_backend
 from undeepvo.inference.io import (
     ImageSource,
     camera_to_cam0,
@@ -59,13 +59,11 @@ METADATA_NAME = "infer.json"  # written last: a folder with it is a finished `un
 OUTPUT_NAMES = ("poses.txt", "poses_tum.txt", "trajectory.png", METADATA_NAME, "depth", "depth_png")
 
 
-def load_engine(engine_or_checkpoint, device=None, precision: str = "fp32", refine: bool = False) -> Engine:
-    """:func:`_load_engine`, wrapped in :class:`~undeepvo.inference.refine.RefinedEngine` when
-    ``refine`` (test-time photometric pose refinement on the predicted depth)."""
-    engine = _load_engine(engine_or_checkpoint, device, precision)
-    if refine and not isinstance(engine, RefinedEngine):
-        engine = RefinedEngine(engine)
-    return engine
+def load_engine(engine_or_checkpoint, device=None, precision: str = "fp32", backend: str = "none") -> Engine:
+    """:func:`_load_engine` with the pose back end ``backend`` on top (see
+    :mod:`undeepvo.inference.backends`: ``"none"``, the pose network alone; ``"pair"``;
+    ``"window"``)."""
+    return with_backend(_load_engine(engine_or_checkpoint, device, precision), backend)
 
 
 def _load_engine(engine_or_checkpoint, device=None, precision: str = "fp32") -> Engine:
@@ -137,10 +135,10 @@ class Odometry:
             an export folder (``undeepvo export --fast``: the int8 fast path; ``--format aoti``: the compiled one).
         camera: intrinsics of the frames that will be fed, at their own size.
         device, precision: used when loading a checkpoint (device None: cuda when available).
-        refine: refine each pose photometrically on the predicted depth
-            (:mod:`undeepvo.inference.refine`): far more accurate, about 55 ms a frame on 2 CPU cores at 256x80.
-            Off by default here, unlike :func:`run_sequence` and ``undeepvo infer``: this is the
-            streaming, camera-rate interface, and refinement costs several times the networks.
+        backend: the pose back end (:mod:`undeepvo.inference.backends`): ``"none"``, the pose
+            network alone (the default here, unlike :func:`run_sequence` and ``undeepvo infer``:
+            this is the lowest-latency interface, and with an export folder it computes two frames
+            at once); ``"pair"`` or ``"window"`` for the refined trajectory, one frame at a time.
 
     Example::
 
@@ -153,10 +151,10 @@ class Odometry:
             ...
     """
 
-    def __init__(self, engine_or_checkpoint, camera: Camera, device=None, precision: str = "fp32", refine: bool = False):
+    def __init__(self, engine_or_checkpoint, camera: Camera, device=None, precision: str = "fp32", backend: str = "none"):
         if not isinstance(camera, Camera):
             raise TypeError(f"camera must be a Camera, got {type(camera).__name__}")
-        self.engine = load_engine(engine_or_checkpoint, device, precision, refine)
+        self.engine = load_engine(engine_or_checkpoint, device, precision, backend)
         self.camera = camera
         self.reset()
 
@@ -306,7 +304,7 @@ def run_sequence(
     plot: bool = True,
     progress: bool = True,
     video=None,
-    refine: bool = True,
+    backend: str = DEFAULT_BACKEND,
 ) -> dict:
     """Odometry and depth over a whole sequence, written to ``out_dir``.
 
@@ -324,8 +322,9 @@ def run_sequence(
         max_frames: use only the first frames. fps: timestamps for TUM output (see :func:`frame_times`).
         video: an ``.mp4`` path, or None: also write image | depth | top view of the trajectory so far
             per frame, at the input's frame rate (:class:`undeepvo.inference.video.TrajectoryVideo`).
-        refine: refine each pose photometrically on the predicted depth (:mod:`undeepvo.inference.refine`;
-            the default, as in ``undeepvo infer``). False: the pose network alone, several times faster.
+        backend: the pose back end (:mod:`undeepvo.inference.backends`): ``"none"`` (the pose network
+            alone, the fastest), ``"pair"`` or ``"window"``; the default is
+            :data:`~undeepvo.inference.backends.DEFAULT_BACKEND`, as in ``undeepvo infer``.
 
     The outputs are written into a temporary folder beside ``out_dir`` that replaces it once
     complete (a failed or interrupted run leaves ``out_dir`` as it was, never a partial result);
@@ -354,7 +353,7 @@ def run_sequence(
     if video is not None and not video_inside:
         check_output_file(video, "--video", inputs=inputs, what="a video")
     options = dict(calib=calib, camera_index=camera_index, batch=batch, device=device, precision=precision, depth=depth,
-                   depth_size=depth_size, max_frames=max_frames, fps=fps, plot=plot, progress=progress, refine=refine)
+                   depth_size=depth_size, max_frames=max_frames, fps=fps, plot=plot, progress=progress, backend=backend)
     with staged_folder(final) as stage, ExitStack() as files:
         if video is None:
             staged_video = None
@@ -398,7 +397,7 @@ def _moved(path: str, moved: dict) -> str:
 def _run_into(source, checkpoint_or_engine, out_dir, camera=None, *, calib=None, camera_index: int = 2, batch: int = 8,
               device=None, precision: str = "fp32", depth: bool = True, depth_size: str = "input",
               max_frames: int | None = None, fps: float | None = None, plot: bool = True, progress: bool = True,
-              video=None, refine: bool = False) -> dict:
+              video=None, backend: str = "none") -> dict:
     """The work of :func:`run_sequence`, written into the empty folder ``out_dir``."""
     if batch < 1:
         raise ConfigError(f"--batch must be >= 1, got {batch}")
@@ -421,7 +420,7 @@ def _run_into(source, checkpoint_or_engine, out_dir, camera=None, *, calib=None,
         from undeepvo.inference.video import TrajectoryVideo, frame_rate
 
         video_out = TrajectoryVideo(video, frame_rate(times), T_cam0_camera, reference)
-    engine = load_engine(checkpoint_or_engine, device, precision, refine)
+    engine = load_engine(checkpoint_or_engine, device, precision, backend)
     out = Path(out_dir)
     depth_dir, png_dir = out / "depth", out / "depth_png"
     if depth:
@@ -508,7 +507,8 @@ def _run_into(source, checkpoint_or_engine, out_dir, camera=None, *, calib=None,
         "depth_size": (list(source.size) if depth_size == "input" else list(engine.size)) if depth else None,
         "device": str(engine.device),
         "precision": engine.precision,
-        "pose_refinement": isinstance(engine, RefinedEngine),
+        "backend": backend_name(engine),
+        "pose_refinement": backend_name(engine) != "none",
         "batch": batch,
         "seconds": elapsed,
         "frames_per_s": count / elapsed if elapsed > 0 else None,

@@ -25,7 +25,7 @@ from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 from undeepvo.geometry.camera import Camera, scale_intrinsics
 from undeepvo.geometry.pose import invert_se3, matrix_to_pose_vec, pose_vec_to_matrix
 from undeepvo.geometry.warp import backproject, project, sample_image, transform_points
-from undeepvo.inference.engine import Engine
+from undeepvo.inference.engine import BackendEngine, Engine
 
 
 @dataclass(frozen=True)
@@ -35,22 +35,47 @@ class RefineSettings:
     Args:
         levels: pyramid levels, coarsest first; level ``s`` works at ``1 / 2**s`` of the network size.
             The coarse levels widen the basin (a 3 deg turn is ~8 px at 256x80, 1 px at level 3).
-        iterations: Gauss-Newton iterations per level.
+        iterations: most Gauss-Newton iterations per level.
         huber: Huber threshold on the intensity residual (images in [0, 1]).
         max_depth: pixels predicted farther than this (metres, e.g. sky) are left out: their
             depth carries no translation and is the least reliable.
+        occlusion: with the depth of both frames, a point that lands more than this fraction
+            behind the surface the other frame sees there is hidden in it and left out. Without
+            the test, the background next to a near object (a parked car) is compared with the
+            object that covers it in the other frame, and pulls the pose sideways. None: no test.
+        outlier_sigmas: residuals larger than this many robust standard deviations
+            (``1.4826 * median |r|`` of the pair at the level's start, at least ``huber``) are
+            left out: a moving car breaks the static-scene model, and Huber alone only halves
+            its pull. None: Huber weights only.
+        tolerance: a level ends early once every pair's last update moved it by less than this
+            (translation in metres plus rotation in radians).
+        max_points: per frame and level, only this many pixels take part, those of the largest
+            image gradient (DSO's sparse points: the flat ones add little but cost as much).
+            None: every usable pixel.
     """
 
     levels: tuple[int, ...] = (3, 2, 1, 0)
     iterations: int = 6
     huber: float = 0.04
     max_depth: float = 60.0
+    occlusion: float | None = 0.1
+    outlier_sigmas: float | None = 5.0
+    tolerance: float = 1e-5
+    max_points: int | None = None
 
     def __post_init__(self):
         if not self.levels or any(int(s) < 0 for s in self.levels):
             raise ValueError(f"levels must be non-negative pyramid levels, got {self.levels}")
         if self.iterations < 1:
             raise ValueError(f"iterations must be >= 1, got {self.iterations}")
+        for name in ("occlusion", "outlier_sigmas"):
+            value = getattr(self, name)
+            if value is not None and not value > 0:
+                raise ValueError(f"{name} must be > 0 or None, got {value}")
+        if self.max_points is not None and self.max_points < 6:
+            raise ValueError(f"max_points must be >= 6 (six pose parameters) or None, got {self.max_points}")
+        if not self.tolerance >= 0:
+            raise ValueError(f"tolerance must be >= 0, got {self.tolerance}")
 
 
 def _gray(image: torch.Tensor) -> torch.Tensor:
@@ -73,16 +98,21 @@ def _increment(xi: torch.Tensor) -> torch.Tensor:
     return T
 
 
-def _level_inputs(image_k, image_k1, depth_k, K, level: int, max_depth: float):
-    """Points of frame k ``(B, 3, N)``, its grey values ``(B, 1, N)``, the source stack (grey and
-    its gradients) ``(B, 3, h, w)``, the usable-pixel mask ``(B, 1, N)`` and ``K`` at the level."""
+def _level_inputs(image_k, image_k1, depth_k, K, level: int, max_depth: float, depth_k1=None, max_points=None):
+    """Points of frame k ``(B, 3, N)``, its grey values ``(B, 1, N)``, the source stack (grey, its
+    gradients and, given ``depth_k1`` ``(B, 1, H, W)``, its inverse depth for the occlusion test)
+    ``(B, 3 or 4, h, w)``, the usable-pixel mask ``(B, 1, N)`` and ``K`` at the level.
+    ``max_points``: keep only that many pixels, those of the largest gradient (``N <= max_points``)."""
     H, W = image_k.shape[-2:]
+    inverse_k1 = None if depth_k1 is None else 1.0 / depth_k1.clamp(min=1e-3)
     if level:
         h, w = max(1, H // 2**level), max(1, W // 2**level)
         image_k = F.interpolate(image_k, size=(h, w), mode="area")
         image_k1 = F.interpolate(image_k1, size=(h, w), mode="area")
         # Inverse depth is what averages well across an edge; area-average it, then invert.
         depth_k = 1.0 / F.interpolate(1.0 / depth_k.clamp(min=1e-3), size=(h, w), mode="area")
+        if inverse_k1 is not None:
+            inverse_k1 = F.interpolate(inverse_k1, size=(h, w), mode="area")
         K = scale_intrinsics(K, w / W, h / H)
     gray_k, gray_k1 = _gray(image_k), _gray(image_k1)
     points = backproject(depth_k, K)
@@ -91,20 +121,37 @@ def _level_inputs(image_k, image_k1, depth_k, K, level: int, max_depth: float):
     # Pixels with no texture add nothing but noise; keep those with some gradient.
     grad_k = _image_gradients(gray_k).abs().sum(1, keepdim=True).view(B, 1, -1)
     usable = usable & (grad_k > 1e-3)
-    source = torch.cat([gray_k1, _image_gradients(gray_k1)], 1)
-    return points.view(B, 3, -1), gray_k.view(B, 1, -1), source, usable, K
+    source = torch.cat([gray_k1, _image_gradients(gray_k1)] + ([inverse_k1] if inverse_k1 is not None else []), 1)
+    points, gray_k = points.view(B, 3, -1), gray_k.view(B, 1, -1)
+    if max_points is not None and usable.shape[-1] > max_points:
+        # Sorted indices: the kept pixels stay in image order, whatever order topk found them in.
+        keep = torch.topk(grad_k * usable, max_points, dim=-1).indices.sort(dim=-1).values  # (B, 1, M)
+        points = points.gather(2, keep.expand(B, 3, -1))
+        gray_k, usable = gray_k.gather(2, keep), usable.gather(2, keep)
+    return points, gray_k, source, usable, K
 
 
-def _residuals(T_source_target, points, target, source, usable, K):
+def _residuals(T_source_target, points, target, source, usable, K, occlusion=None, limit=None):
     """Residuals ``(B, 1, N)``, source gradients at the warped positions ``(B, 2, N)``, the
-    points in the source frame ``(B, 3, N)`` and the valid mask ``(B, 1, N)``."""
+    points in the source frame ``(B, 3, N)`` and the valid mask ``(B, 1, N)``.
+
+    ``occlusion``: the tolerance of the occlusion test, with the source's inverse depth as the
+    4th channel of ``source``. ``limit``: ``(B, 1)`` largest residual kept (outliers), or None.
+    """
     B, _, N = points.shape
     moved = transform_points(T_source_target, points.view(B, 3, N, 1))  # (B, 3, N, 1): warp.py's image layout
     pix, in_front = project(moved, K)
     sampled, inside = sample_image(source, pix)
     valid = usable & (in_front & inside).view(B, 1, N)
     sampled = sampled.view(B, -1, N)
-    return sampled[:, :1] - target, sampled[:, 1:], moved.view(B, 3, N), valid
+    moved = moved.view(B, 3, N)
+    if occlusion is not None and sampled.shape[1] == 4:
+        # z / z_seen > 1 + tolerance: behind what the source camera sees there.
+        valid = valid & (moved[:, 2:3] * sampled[:, 3:4] < 1.0 + occlusion)
+    residual = sampled[:, :1] - target
+    if limit is not None:
+        valid = valid & (residual.abs()[:, 0] < limit).unsqueeze(1)
+    return residual, sampled[:, 1:3], moved, valid
 
 
 def _point_gradient(grad, moved, K):
@@ -115,9 +162,10 @@ def _point_gradient(grad, moved, K):
     return torch.stack([gu / z, gv / z, -(gu * x + gv * y) / z**2], -1)
 
 
-def _evaluate(T_k1_k, directions, K):
+def _evaluate(T_k1_k, directions, K, occlusion=None, limits=None):
     """Residuals ``(B, N)``, their Jacobian ``(B, N, 6)`` for the left increment
     ``T_k1_k <- [R(w), v] T_k1_k`` and the valid mask ``(B, N)``, over every direction.
+    ``occlusion`` and ``limits`` (one ``(B, 1)`` or None per direction): see :func:`_residuals`.
 
     Forward (frame k from k+1): a point ``X`` of frame k lands at ``X' = T_k1_k X``, and the
     increment moves it by ``v + w x X'``: ``J = [g, X' x g]`` with ``g = d r / d X'``.
@@ -126,9 +174,10 @@ def _evaluate(T_k1_k, directions, K):
     ``J = [-q, q x X]`` with ``q = R_k_k1^T g``.
     """
     residuals, jacobians, valids = [], [], []
-    for backward, (points, target, source, usable) in enumerate(directions):
+    limits = limits or [None] * len(directions)
+    for backward, ((points, target, source, usable), limit) in enumerate(zip(directions, limits)):
         T = invert_se3(T_k1_k) if backward else T_k1_k
-        residual, grad, moved, valid = _residuals(T, points, target, source, usable, K)
+        residual, grad, moved, valid = _residuals(T, points, target, source, usable, K, occlusion, limit)
         g = _point_gradient(grad, moved, K)
         if backward:
             q = g @ T[:, :3, :3]  # rows: (R^T g)^T
@@ -141,11 +190,30 @@ def _evaluate(T_k1_k, directions, K):
     return torch.cat(residuals, 1), torch.cat(jacobians, 1), torch.cat(valids, 1)
 
 
-def _huber_cost(residual, valid, huber):
-    """Mean Huber cost ``(B,)`` over the valid entries of each pair's residuals ``(B, N)``."""
+def _outlier_limits(residual, valid, directions: int, settings: "RefineSettings"):
+    """Per direction, the largest residual ``(B, 1)`` kept: ``outlier_sigmas`` robust standard
+    deviations of the valid residuals ``(B, N)`` (at least ``huber``), or None without a cut."""
+    if settings.outlier_sigmas is None:
+        return None
+    limits = []
+    for r, v in zip(residual.chunk(directions, 1), valid.chunk(directions, 1)):
+        magnitude = torch.where(v, r.abs(), torch.full_like(r, float("nan")))
+        sigma = 1.4826 * torch.nan_to_num(magnitude.nanmedian(1).values, nan=settings.huber)
+        limits.append((settings.outlier_sigmas * sigma).clamp(min=settings.huber).unsqueeze(1))
+    return limits
+
+
+def _huber_cost(residual, valid, huber, usable=None):
+    """Mean Huber cost ``(B,)`` of each pair's residuals ``(B, N)``: over the valid entries, or,
+    given the ``usable`` mask ``(B, N)``, over the usable ones with each that is not valid (out of
+    view, occluded or an outlier) charged ``huber**2 / 2``. Then no step can lower the cost by
+    pushing points out of the comparison."""
     a = residual.abs()
     rho = torch.where(a <= huber, 0.5 * a**2, huber * (a - 0.5 * huber))
-    return (rho * valid).sum(1) / valid.sum(1).clamp(min=1)
+    if usable is None:
+        return (rho * valid).sum(1) / valid.sum(1).clamp(min=1)
+    lost = (usable & ~valid).sum(1)
+    return ((rho * valid).sum(1) + 0.5 * huber**2 * lost) / usable.sum(1).clamp(min=1)
 
 
 def refine_pose(image_k: torch.Tensor, image_k1: torch.Tensor, depth_k: torch.Tensor, K: torch.Tensor,
@@ -178,16 +246,23 @@ def refine_pose(image_k: torch.Tensor, image_k1: torch.Tensor, depth_k: torch.Te
     huber = settings.huber
     image_k, image_k1, depth_k, K = image_k.float(), image_k1.float(), depth_k.float(), K.float()
     depth_k1 = depth_k1.float() if depth_k1 is not None else None
+    occlusion = settings.occlusion if depth_k1 is not None else None
     with torch.no_grad():
         for level in settings.levels:
-            points, target, source, usable, K_s = _level_inputs(image_k, image_k1, depth_k, K, level, settings.max_depth)
+            points, target, source, usable, K_s = _level_inputs(
+                image_k, image_k1, depth_k, K, level, settings.max_depth, depth_k1 if occlusion else None, settings.max_points)
             directions = [(points, target, source, usable)]
             if depth_k1 is not None:
-                *back, _ = _level_inputs(image_k1, image_k, depth_k1, K, level, settings.max_depth)
+                *back, _ = _level_inputs(image_k1, image_k, depth_k1, K, level, settings.max_depth, depth_k if occlusion else None,
+                                         settings.max_points)
                 directions.append(tuple(back))
             damping = torch.full((B,), 1e-3, device=T.device)
-            r, J, valid = _evaluate(T, directions, K_s)
-            cost = _huber_cost(r, valid, huber)
+            r, _, valid = _evaluate(T, directions, K_s, occlusion)
+            # The outlier cut is fixed for the level, so that costs within it compare like with like.
+            limits = _outlier_limits(r, valid, len(directions), settings)
+            r, J, valid = _evaluate(T, directions, K_s, occlusion, limits)
+            usable_all = torch.cat([d[3][:, 0] for d in directions], 1)  # (B, N) of every direction
+            cost = _huber_cost(r, valid, huber, usable_all)
             for _ in range(settings.iterations):
                 weight = torch.where(r.abs() <= huber, torch.ones_like(r), huber / r.abs().clamp(min=1e-12)) * valid
                 Jw = J * weight.unsqueeze(-1)
@@ -197,8 +272,8 @@ def refine_pose(image_k: torch.Tensor, image_k1: torch.Tensor, depth_k: torch.Te
                 system = hessian + damping.double().view(B, 1, 1) * torch.diag_embed(diag)
                 xi = torch.nan_to_num(-torch.linalg.solve(system, gradient.unsqueeze(-1))[..., 0]).float()
                 candidate = _increment(xi) @ T
-                new_r, new_J, new_valid = _evaluate(candidate, directions, K_s)
-                new_cost = _huber_cost(new_r, new_valid, huber)
+                new_r, new_J, new_valid = _evaluate(candidate, directions, K_s, occlusion, limits)
+                new_cost = _huber_cost(new_r, new_valid, huber, usable_all)
                 better = new_cost < cost
                 T = torch.where(better.view(B, 1, 1), candidate, T)
                 r = torch.where(better.view(B, 1), new_r, r)
@@ -206,10 +281,13 @@ def refine_pose(image_k: torch.Tensor, image_k1: torch.Tensor, depth_k: torch.Te
                 valid = torch.where(better.view(B, 1), new_valid, valid)
                 cost = torch.where(better, new_cost, cost)
                 damping = torch.where(better, damping * 0.3, damping * 10.0).clamp(1e-6, 1e6)
+                # Converged: every pair's proposed step is negligible, accepted or not.
+                if bool(torch.all(xi[:, :3].norm(dim=1) + xi[:, 3:].norm(dim=1) < settings.tolerance)):
+                    break
     return matrix_to_pose_vec(invert_se3(T)).float()
 
 
-class RefinedEngine(Engine):
+class RefinedEngine(BackendEngine):
     """An :class:`~undeepvo.inference.engine.Engine` whose poses are the base engine's, refined by
     :func:`refine_pose` with the symmetric cost on the base engine's depth of both frames. Depth
     is the base engine's, unchanged.
@@ -219,27 +297,8 @@ class RefinedEngine(Engine):
     """
 
     def __init__(self, base: Engine, settings: RefineSettings = RefineSettings()):
-        self.base = base
+        super().__init__(base)
         self.settings = settings
-        self.size = base.size
-        self.train_camera = base.train_camera
-        self.device = base.device
-        self.precision = base.precision
-        self.workers = base.workers
-        self.checkpoint_step = base.checkpoint_step
-        if hasattr(base, "config"):
-            self.config = base.config
-        # The frames, camera and depth of the last pose_vectors call: inference asks for the depth
-        # of the same frames right after (infer_frames), which then need no second network pass.
-        self._last_depth: tuple[torch.Tensor, Camera | None, torch.Tensor] | None = None
-
-    def depth(self, frames, camera: Camera | None = None):
-        if self._last_depth is not None:
-            seen, seen_camera, depth = self._last_depth
-            n = len(frames)
-            if seen_camera == camera and n <= len(seen) and torch.equal(seen[-n:], frames):
-                return depth[-n:]
-        return self.base.depth(frames, camera)
 
     def _depth_after_last(self, frames, camera: Camera | None):
         """Depth of ``frames``; the first one's is reused if the last call's frames ended with it."""
@@ -268,5 +327,3 @@ class RefinedEngine(Engine):
         K = net_camera.K_tensor(device=device).expand(n, 3, 3)
         return refine_pose(frames_k.float().to(device), frames_k1.float().to(device), depth_k, K, init, self.settings, depth_k1)
 
-    def map_ordered(self, fn, items):
-        return self.base.map_ordered(fn, items)
