@@ -97,6 +97,9 @@ def test_refinement_checks_shapes_and_settings(turning_pairs):
         refine_pose(s["image_k"], s["image_k1"], s["depth_k"], s["K"], s["gt"][:, :5])
     with pytest.raises(ValueError, match="iterations"):
         RefineSettings(iterations=0)
+    for bad in (dict(max_points=5), dict(occlusion=0.0), dict(outlier_sigmas=-1.0), dict(tolerance=-1e-6)):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            RefineSettings(**bad)
 
 
 def test_infer_refine_writes_refined_poses(tiny_checkpoint, tiny_kitti, tmp_path):
@@ -255,4 +258,33 @@ def test_refinement_from_the_truth_has_no_heading_drift_beside_near_and_moving_c
     assert abs(drift) < 0.3, f"{drift:.3f} deg of heading over {len(gt)} pairs"
     # The control: without the two, the same frames drift by 1 deg or more (-1.1 and -3.4 when
     # this test was written), so the bound above is one that the old refinement fails.
-    assert abs(yaw_error_sum(RefineSettings(occlusion=None, outlier_sigmas=None))) > 0.8
+    assert abs(yaw_error_sum(RefineSettings(occlusion=None, outlier_sigmas=None, max_points=None))) > 0.8
+
+
+def test_increment_is_the_rotation_of_its_axis_angle():
+    from kornia.geometry.conversions import axis_angle_to_rotation_matrix
+
+    from undeepvo.inference.refine import _increment
+
+    xi = torch.randn(64, 6, generator=torch.Generator().manual_seed(0), dtype=torch.float64) * 0.5
+    xi[0, 3:], xi[1, 3:] = 0.0, 1e-12  # no rotation, and next to none
+    T = _increment(xi)
+    assert torch.allclose(T[:, :3, :3], axis_angle_to_rotation_matrix(xi[:, 3:]), atol=1e-12)
+    assert torch.equal(T[:, :3, 3], xi[:, :3]) and torch.equal(T[:, 3], torch.tensor([0.0, 0, 0, 1]).expand(64, 4))
+    # A known value: a quarter turn about y maps the camera's z axis onto x.
+    quarter = _increment(torch.tensor([[0.0, 0, 0, 0, math.pi / 2, 0]], dtype=torch.float64))[0, :3, :3]
+    assert torch.allclose(quarter @ torch.tensor([0.0, 0, 1], dtype=torch.float64), torch.tensor([1.0, 0, 0], dtype=torch.float64), atol=1e-12)
+
+
+def test_sparse_points_spread_over_the_image_and_still_recover_the_motion(turning_pairs):
+    from undeepvo.inference.refine import _level_inputs
+
+    s = turning_pairs
+    points, _, _, usable, _ = _level_inputs(s["image_k"], s["image_k1"], s["depth_k"], s["K"], 0, 60.0, max_points=320)
+    assert points.shape[-1] == 320  # 256x80 in blocks of sqrt(20480 / 320) = 8 pixels: 32 x 10
+    # One point per block: their pixel columns cover the width, not one strong edge.
+    u = (points[:, 0] / points[:, 2]) * s["K"][:, 0, 0, None] + s["K"][:, 0, 2, None]
+    assert float(u.min()) < 16 and float(u.max()) > 240
+    pose = refine_pose(s["image_k"], s["image_k1"], s["depth_k"], s["K"], 0.6 * s["gt"], RefineSettings(max_points=1024), s["depth_k1"])
+    t_err, r_err = _errors(pose, s["gt"])
+    assert torch.all(t_err < 0.05) and torch.all(r_err < 0.1), (t_err, r_err)

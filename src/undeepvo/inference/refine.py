@@ -16,11 +16,11 @@ Convention: pose vectors are ``(tx, ty, tz, rx, ry, rz)`` of ``T_k_k1`` (metres,
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
-from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
 from undeepvo.geometry.camera import Camera, scale_intrinsics
 from undeepvo.geometry.pose import invert_se3, matrix_to_pose_vec, pose_vec_to_matrix
@@ -49,9 +49,9 @@ class RefineSettings:
             its pull. None: Huber weights only.
         tolerance: a level ends early once every pair's last update moved it by less than this
             (translation in metres plus rotation in radians).
-        max_points: per frame and level, only this many pixels take part, those of the largest
-            image gradient (DSO's sparse points: the flat ones add little but cost as much).
-            None: every usable pixel.
+        max_points: per frame and level, about this many pixels take part: the image is cut into
+            square blocks and the strongest gradient of each is kept (DSO's sparse points: the flat
+            ones add little but cost as much). None: every usable pixel.
     """
 
     levels: tuple[int, ...] = (3, 2, 1, 0)
@@ -61,7 +61,7 @@ class RefineSettings:
     occlusion: float | None = 0.1
     outlier_sigmas: float | None = 5.0
     tolerance: float = 1e-5
-    max_points: int | None = None
+    max_points: int | None = 1024
 
     def __post_init__(self):
         if not self.levels or any(int(s) < 0 for s in self.levels):
@@ -91,9 +91,19 @@ def _image_gradients(image: torch.Tensor) -> torch.Tensor:
 
 
 def _increment(xi: torch.Tensor) -> torch.Tensor:
-    """``(B, 4, 4)`` transform ``[R(w), v]`` of an update ``xi = (v, w)`` ``(B, 6)``, ``w`` an axis-angle."""
+    """``(B, 4, 4)`` transform ``[R(w), v]`` of an update ``xi = (v, w)`` ``(B, 6)``, ``w`` an axis-angle.
+
+    Rodrigues' formula written out (kornia's general conversion costs several times more, and
+    this runs at every Gauss-Newton step): ``R = I + sin(a) [k]x + (1 - cos(a)) [k]x^2``.
+    """
+    w = xi[:, 3:]
+    angle = w.norm(dim=1, keepdim=True)  # (B, 1)
+    k = w / angle.clamp(min=1e-12)
+    zero = torch.zeros_like(k[:, 0])
+    skew = torch.stack([zero, -k[:, 2], k[:, 1], k[:, 2], zero, -k[:, 0], -k[:, 1], k[:, 0], zero], 1).view(-1, 3, 3)
+    sin, one_minus_cos = torch.sin(angle).view(-1, 1, 1), (1 - torch.cos(angle)).view(-1, 1, 1)
     T = torch.eye(4, dtype=xi.dtype, device=xi.device).repeat(len(xi), 1, 1)
-    T[:, :3, :3] = axis_angle_to_rotation_matrix(xi[:, 3:])
+    T[:, :3, :3] += sin * skew + one_minus_cos * (skew @ skew)
     T[:, :3, 3] = xi[:, :3]
     return T
 
@@ -102,7 +112,7 @@ def _level_inputs(image_k, image_k1, depth_k, K, level: int, max_depth: float, d
     """Points of frame k ``(B, 3, N)``, its grey values ``(B, 1, N)``, the source stack (grey, its
     gradients and, given ``depth_k1`` ``(B, 1, H, W)``, its inverse depth for the occlusion test)
     ``(B, 3 or 4, h, w)``, the usable-pixel mask ``(B, 1, N)`` and ``K`` at the level.
-    ``max_points``: keep only that many pixels, those of the largest gradient (``N <= max_points``)."""
+    ``max_points``: keep about that many pixels, the strongest gradient of each of as many blocks."""
     H, W = image_k.shape[-2:]
     inverse_k1 = None if depth_k1 is None else 1.0 / depth_k1.clamp(min=1e-3)
     if level:
@@ -123,9 +133,14 @@ def _level_inputs(image_k, image_k1, depth_k, K, level: int, max_depth: float, d
     usable = usable & (grad_k > 1e-3)
     source = torch.cat([gray_k1, _image_gradients(gray_k1)] + ([inverse_k1] if inverse_k1 is not None else []), 1)
     points, gray_k = points.view(B, 3, -1), gray_k.view(B, 1, -1)
-    if max_points is not None and usable.shape[-1] > max_points:
-        # Sorted indices: the kept pixels stay in image order, whatever order topk found them in.
-        keep = torch.topk(grad_k * usable, max_points, dim=-1).indices.sort(dim=-1).values  # (B, 1, M)
+    block = 0 if max_points is None else round(math.sqrt(usable.shape[-1] / max_points))
+    if block >= 2:
+        # DSO's choice: the strongest gradient of each block, so the points spread over the image
+        # (the strongest of the whole image would crowd on a few edges and bias the pose).
+        h, w = gray_k1.shape[-2:]
+        score = (grad_k * usable).view(B, 1, h, w)
+        _, keep = F.max_pool2d(score, block, block, ceil_mode=True, return_indices=True)
+        keep = keep.view(B, 1, -1)  # (B, 1, M) flat pixel indices, in image order
         points = points.gather(2, keep.expand(B, 3, -1))
         gray_k, usable = gray_k.gather(2, keep), usable.gather(2, keep)
     return points, gray_k, source, usable, K
