@@ -136,6 +136,10 @@ DEFAULT_CONFIG: dict = {
         # steps or 30 minutes: compiling takes 2-5 minutes on 2 cores with a cold cache, and a
         # cpu-preset step is 1.2-1.4x faster than eager), true or false.
         "compile": "auto",
+        # Folder of the compile cache kept between runs (inductor's FX graph, AOT autograd and kernel
+        # caches; training/step.py). None: $XDG_CACHE_HOME/undeepvo/inductor (~/.cache/undeepvo/inductor).
+        # A TORCHINDUCTOR_CACHE_DIR set in the environment wins.
+        "compile_cache": None,
         "seed": 0,
         "grad_clip": 10.0,  # max global grad norm; None disables
         "max_bad_steps": 20,  # consecutive non-finite steps before training stops
@@ -440,6 +444,7 @@ SCHEMA: dict[str, dict[str, Value]] = {
         "precision": _choice(*TRAIN_PRECISIONS),
         "channels_last": _BOOL,
         "compile": _choice("auto", True, False),
+        "compile_cache": Value("str", nullable=True),
         "seed": _int(0),
         "grad_clip": _float(0, low_open=True, nullable=True),
         "max_bad_steps": _int(1),

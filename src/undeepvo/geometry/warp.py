@@ -15,6 +15,8 @@ import functools
 import torch
 import torch.nn.functional as F
 
+from undeepvo.utils.precision import fp32_region
+
 
 def full_precision(fn):
     """Run ``fn`` with autocast disabled and floating tensor arguments promoted to float32."""
@@ -29,7 +31,7 @@ def full_precision(fn):
         args = tuple(up(a) for a in args)
         kwargs = {k: up(v) for k, v in kwargs.items()}
         device_type = next((a.device.type for a in args if isinstance(a, torch.Tensor)), "cpu")
-        with torch.autocast(device_type=device_type, enabled=False):
+        with fp32_region(device_type):
             return fn(*args, **kwargs)
 
     return wrapper

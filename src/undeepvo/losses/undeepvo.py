@@ -16,6 +16,7 @@ from undeepvo.losses.terms import (
     stereo_disparities,
     temporal_losses,
 )
+from undeepvo.utils.precision import fp32_region
 
 TERMS = (
     "spatial_photometric",
@@ -142,5 +143,5 @@ class UnDeepVOLoss(nn.Module):
         self.weights = dict(weights)
 
     def forward(self, images, depths, poses, K, baseline, masks=None):
-        with torch.autocast(device_type=K.device.type, enabled=False):
+        with fp32_region(K.device.type):
             return undeepvo_loss(images, depths, poses, K, baseline, self.weights, masks)

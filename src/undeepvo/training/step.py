@@ -17,8 +17,10 @@ a missing compiler never stops training.
 
 from __future__ import annotations
 
+import os
 import time
 import warnings
+from pathlib import Path
 
 import torch
 
@@ -54,6 +56,50 @@ def should_compile(setting, total_steps: int | None, minutes: float | None) -> b
     if minutes is not None:
         return minutes >= AUTO_COMPILE_MIN_MINUTES
     return total_steps is not None and total_steps >= AUTO_COMPILE_MIN_STEPS
+
+
+COMPILE_CACHE_ENV = "TORCHINDUCTOR_CACHE_DIR"  # inductor's FX graph, AOT autograd and kernel caches live here
+
+
+def compile_cache_dir(setting: str | None = None) -> Path:
+    """The folder of the compile cache: ``setting`` (``train.compile_cache``) when given, else
+    ``$XDG_CACHE_HOME/undeepvo/inductor`` (``~/.cache/undeepvo/inductor``). torch's own default,
+    ``/tmp/torchinductor_$USER``, is lost to every reboot or /tmp cleaner, and with it the minutes of
+    a cold compile."""
+    if setting:
+        return Path(setting).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "undeepvo" / "inductor"
+
+
+def use_compile_cache(setting: str | None = None) -> Path:
+    """Point inductor's on-disk caches at :func:`compile_cache_dir` before the first compile, and
+    return the folder in use. A ``TORCHINDUCTOR_CACHE_DIR`` set in the environment to another folder
+    than torch's default wins; torch's default is replaced, since inductor writes it into the
+    environment itself as soon as anything asks for its cache folder (importing the trainer's
+    modules does). The FX graph and AOT autograd caches, on by default in torch 2.13, are switched
+    on explicitly: a warm start then skips inductor and gcc, and only Dynamo's tracing is left."""
+    import torch._functorch.config as functorch_config
+    import torch._inductor.config as inductor_config
+    from torch._inductor.runtime.cache_dir_utils import default_cache_dir
+
+    given = os.environ.get(COMPILE_CACHE_ENV)
+    if given is None or os.path.abspath(given) == os.path.abspath(default_cache_dir()):
+        folder = compile_cache_dir(setting)
+        folder.mkdir(parents=True, exist_ok=True)
+        os.environ[COMPILE_CACHE_ENV] = str(folder)
+    inductor_config.fx_graph_cache = True
+    # Both switches are guarded: the supported torch range (2.11-2.14) does not have all of them.
+    if hasattr(functorch_config, "enable_autograd_cache"):
+        functorch_config.enable_autograd_cache = True
+    # The networks' graph holds custom autograd Functions (models/layers.py _BatchNormRows), for
+    # which AOT autograd bypasses its cache unless told they are safe to key by their graph: without
+    # this every warm start traced the networks' joint graph again (torch 2.13, counted with
+    # torch._dynamo.utils.counters: autograd_cache_bypass). The cost: an edit of such a Function's
+    # backward alone does not change the cache key, so clear the folder after editing one.
+    if hasattr(functorch_config, "autograd_cache_allow_custom_autograd_functions"):
+        functorch_config.autograd_cache_allow_custom_autograd_functions = True
+    return Path(os.environ[COMPILE_CACHE_ENV])
 
 
 class TrainStep:

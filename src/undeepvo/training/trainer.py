@@ -35,7 +35,7 @@ from undeepvo.training.distributed import DistInfo, barrier, cleanup, init_distr
 from undeepvo.training.interrupt import StopSignals, interrupted
 from undeepvo.training.run_folder import check_run_folder, clear_run_folder, with_absolute_paths
 from undeepvo.training.sampler import ResumableDistributedSampler
-from undeepvo.training.step import TrainStep, adam, should_compile
+from undeepvo.training.step import TrainStep, adam, should_compile, use_compile_cache
 from undeepvo.utils.precision import resolve_precision
 from undeepvo.utils.progress import Progress
 
@@ -398,8 +398,11 @@ class Trainer:
         self._start_time = time.perf_counter()
         self._open_run_folder()
         self._plan_length(steps, minutes)
+        self.compile_cache = None
         if should_compile(self.tcfg["compile"], self.total_steps, minutes):
+            self.compile_cache = use_compile_cache(self.tcfg.get("compile_cache"))
             self._build_step(compile=True)
+        self.first_step_seconds: float | None = None
         budget = BudgetPlan(minutes, self._start_time) if minutes is not None else None
         replan = budget is not None and self.total_steps is None
         bar = Progress(self.total_steps, "train", unit="step", enabled=self.show_progress)
@@ -418,6 +421,8 @@ class Trainer:
                 if not self._count_step(applied, total):
                     continue
                 samples += self.tcfg["batch_size"] * self.dist.world_size
+                if self.first_step_seconds is None:
+                    self._report_first_step(bar)
                 if replan:
                     self.total_steps = budget.observe(self.step, self.total_steps)
                     bar.total = self.total_steps
@@ -438,6 +443,15 @@ class Trainer:
         if stop:
             raise interrupted(stop, self.step, self.total_steps, self.ckpt_path, self.out_dir, self.dist)
         return self._summary(samples)
+
+    def _report_first_step(self, bar) -> None:
+        """Record, and show above the progress bar, how long the run took to its first step
+        (compilation, when compiled, is most of it; summary.json keeps it as first_step_seconds)."""
+        self.first_step_seconds = time.perf_counter() - self._start_time
+        if self.show_progress:
+            how = (f"compiled in {self.step_fn.compile_seconds:.0f} s, cache {self.compile_cache}" if self.step_fn.compiled
+                   else "eager" if self.compile_cache is None else "compiling failed: eager")
+            bar.write(f"first training step after {self.first_step_seconds:.1f} s ({how})")
 
     def _open_run_folder(self) -> None:
         """Rank 0: clear an overwritten run, write ``config.json``, open TensorBoard."""
@@ -504,6 +518,8 @@ class Trainer:
             "precision": self.precision,
             "compiled": self.step_fn.compiled,
             "compile_seconds": self.step_fn.compile_seconds,
+            "first_step_seconds": self.first_step_seconds,
+            "compile_cache": str(self.compile_cache) if self.compile_cache is not None else None,
             "val": self.last_val,
             "checkpoint": str(self.ckpt_path),
         }
@@ -559,6 +575,7 @@ class Trainer:
                 self.model.depth_net, self.model.pose_net, self.root, self.val_sequences, self.train_camera,
                 tuple(self.config["data"]["cameras"]), self.dist.device, self.tcfg["val_frames"],
                 pose_frames=self.tcfg["val_pose_frames"], cache=self._val_cache,
+                channels_last=bool(self.tcfg["channels_last"]),  # keep the training layout (see validate_sequences)
             )
         finally:
             self.model.train()

@@ -93,20 +93,24 @@ def _load_gt_depths(seq: KittiSequence, count: int, cache: dict | None) -> list[
 
 
 def validate_sequences(depth_net, pose_net, root, sequences, train_camera: Camera, cameras, device, max_frames: int = 0,
-                       batch: int = 8, pose_frames: int = 0, cache: dict | None = None) -> dict:
+                       batch: int = 8, pose_frames: int = 0, cache: dict | None = None, channels_last: bool = False) -> dict:
     """Depth metrics (no scale alignment) and pose accuracy on held-out sequences.
 
     Args:
         max_frames: frames per sequence whose depth is scored (0: all).
         pose_frames: frames per sequence the trajectory is estimated over (0: all).
         cache: a dict that keeps the resized frames and the GT depth between calls (validation runs many times).
+        channels_last: the networks' memory layout during training (``train.channels_last``). The
+            engine moves the networks to its layout in place, so validating a channels_last model in
+            the default layout left training on NCHW weights after the first validation: slower
+            steps, and with a compiled step a recompilation for the new strides.
 
     Returns a flat dict: ``abs_rel``, ``sq_rel``, ``rmse``, ``rmse_log``, ``a1``..``a3`` and
     ``depth_ratio_<lo>_<hi>m`` (the median pred / GT of each distance band) (depth);
     ``trans_ratio_median``, ``trans_err_m``, ``rot_err_deg`` (frame to frame); the keys of
     :func:`trajectory_metrics`; ``frames``.
     """
-    engine = InferenceEngine(depth_net, pose_net, train_camera, device)
+    engine = InferenceEngine(depth_net, pose_net, train_camera, device, channels_last=channels_last)
     gt_depths, pred_depths, gt_rel, pred_rel = [], [], [], []
     gt_traj, est_traj, frames = {}, {}, 0
     for name in sequences:

@@ -58,3 +58,18 @@ def autocast_context(precision: str, device_type: str):
 
     dtype = torch.bfloat16 if precision == "bf16" else torch.float16
     return torch.autocast(device_type=device_type, dtype=dtype)
+
+
+def fp32_region(device_type: str):
+    """A context in which autocast is off, entered only when autocast is on.
+
+    Geometry and the loss run in float32 (see :func:`undeepvo.geometry.warp` and the loss). When
+    autocast is already off, as in the trainer's loss call, an ``autocast(enabled=False)`` block
+    would change nothing, but ``torch.compile`` records it, and AOT autograd then bypasses its
+    on-disk cache, so every run would redo the tracing of the loss.
+    """
+    import torch
+
+    if torch.is_autocast_enabled(device_type):
+        return torch.autocast(device_type=device_type, enabled=False)
+    return contextlib.nullcontext()
