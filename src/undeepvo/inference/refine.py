@@ -218,13 +218,33 @@ def _outlier_limits(residual, valid, directions: int, settings: "RefineSettings"
     return limits
 
 
+def huber_rho(residual: torch.Tensor, huber: float) -> torch.Tensor:
+    """Huber cost of each residual, same shape: ``r**2 / 2`` inside ``huber``, ``huber (|r| - huber / 2)`` outside."""
+    a = residual.abs()
+    return torch.where(a <= huber, 0.5 * a**2, huber * (a - 0.5 * huber))
+
+
+def huber_weight(residual: torch.Tensor, huber: float) -> torch.Tensor:
+    """IRLS weight of the Huber cost, same shape as ``residual``: 1 inside ``huber``, ``huber / |r|`` outside."""
+    a = residual.abs()
+    return torch.where(a <= huber, torch.ones_like(a), huber / a.clamp(min=1e-12))
+
+
+def _within_limits(residual, valid, limits):
+    """``valid`` ``(B, N)`` without the outliers: the entries of each direction's equal share of
+    ``N`` whose ``|residual|`` reaches that direction's limit ``(B, 1)`` (None: no cut)."""
+    if limits is None:
+        return valid
+    limit = torch.cat([l.expand(-1, residual.shape[1] // len(limits)) for l in limits], 1)
+    return valid & (residual.abs() < limit)
+
+
 def _huber_cost(residual, valid, huber, usable=None):
     """Mean Huber cost ``(B,)`` of each pair's residuals ``(B, N)``: over the valid entries, or,
     given the ``usable`` mask ``(B, N)``, over the usable ones with each that is not valid (out of
     view, occluded or an outlier) charged ``huber**2 / 2``. Then no step can lower the cost by
     pushing points out of the comparison."""
-    a = residual.abs()
-    rho = torch.where(a <= huber, 0.5 * a**2, huber * (a - 0.5 * huber))
+    rho = huber_rho(residual, huber)
     if usable is None:
         return (rho * valid).sum(1) / valid.sum(1).clamp(min=1)
     lost = (usable & ~valid).sum(1)
@@ -272,14 +292,14 @@ def refine_pose(image_k: torch.Tensor, image_k1: torch.Tensor, depth_k: torch.Te
                                          settings.max_points)
                 directions.append(tuple(back))
             damping = torch.full((B,), 1e-3, device=T.device)
-            r, _, valid = _evaluate(T, directions, K_s, occlusion)
+            r, J, valid = _evaluate(T, directions, K_s, occlusion)
             # The outlier cut is fixed for the level, so that costs within it compare like with like.
             limits = _outlier_limits(r, valid, len(directions), settings)
-            r, J, valid = _evaluate(T, directions, K_s, occlusion, limits)
+            valid = _within_limits(r, valid, limits)
             usable_all = torch.cat([d[3][:, 0] for d in directions], 1)  # (B, N) of every direction
             cost = _huber_cost(r, valid, huber, usable_all)
             for _ in range(settings.iterations):
-                weight = torch.where(r.abs() <= huber, torch.ones_like(r), huber / r.abs().clamp(min=1e-12)) * valid
+                weight = huber_weight(r, huber) * valid
                 Jw = J * weight.unsqueeze(-1)
                 hessian = (Jw.transpose(1, 2) @ J).double()
                 gradient = (Jw * r.unsqueeze(-1)).sum(1).double()

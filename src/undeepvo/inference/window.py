@@ -37,6 +37,8 @@ from undeepvo.inference.refine import (
     _image_gradients,
     _increment,
     _point_gradient,
+    huber_rho,
+    huber_weight,
     refine_pose,
 )
 
@@ -227,20 +229,12 @@ def pair_jacobians(linearisation, with_host: bool = True):
     return J_target, torch.cat([-q, torch.cross(q, X, dim=-1)], -1)
 
 
-def huber_weight(residual: torch.Tensor, huber: float) -> torch.Tensor:
-    """IRLS weight of the Huber cost, same shape as ``residual``: 1 inside ``huber``, ``huber / |r|`` outside."""
-    a = residual.abs()
-    return torch.where(a <= huber, torch.ones_like(a), huber / a.clamp(min=1e-12))
-
-
 def robust_cost(residual: torch.Tensor, valid: torch.Tensor, usable: torch.Tensor, huber: float) -> torch.Tensor:
     """Mean Huber cost (a scalar) over the ``usable`` points of residuals ``(P, M)``. A usable point
     that is not ``valid`` (it left the image or is occluded) costs what a residual at the threshold
     does: a mean over the valid points alone would let a step lower the cost by pushing points out."""
-    a = residual.abs()
-    rho = torch.where(a <= huber, 0.5 * a**2, huber * (a - 0.5 * huber))
     lost = usable & ~valid
-    return ((rho * valid).sum() + 0.5 * huber**2 * lost.sum()) / usable.sum().clamp(min=1)
+    return ((huber_rho(residual, huber) * valid).sum() + 0.5 * huber**2 * lost.sum()) / usable.sum().clamp(min=1)
 
 
 def normal_equations(residual, weight, J_target, J_host, pairs, n: int):
