@@ -108,6 +108,17 @@ def _increment(xi: torch.Tensor) -> torch.Tensor:
     return T
 
 
+def block_maxima(score: torch.Tensor, block: int, partial: bool = True) -> torch.Tensor:
+    """DSO's sparse points: the flat pixel index ``(B, M)`` (into ``h * w``, in image order) of the
+    largest ``score`` ``(B, 1, h, w)`` in each ``block x block`` square, so that the points spread
+    over the image (the largest of the whole image would crowd on a few strong edges and bias the
+    pose). ``partial``: also the squares cut by the right and bottom borders."""
+    if score.ndim != 4 or score.shape[1] != 1 or block < 1:
+        raise ValueError(f"score must be (B, 1, h, w) and block >= 1, got {tuple(score.shape)}, {block}")
+    _, index = F.max_pool2d(score, block, block, ceil_mode=partial, return_indices=True)
+    return index.flatten(1)
+
+
 def _level_inputs(image_k, image_k1, depth_k, K, level: int, max_depth: float, depth_k1=None, max_points=None):
     """Points of frame k ``(B, 3, N)``, its grey values ``(B, 1, N)``, the source stack (grey, its
     gradients and, given ``depth_k1`` ``(B, 1, H, W)``, its inverse depth for the occlusion test)
@@ -135,12 +146,8 @@ def _level_inputs(image_k, image_k1, depth_k, K, level: int, max_depth: float, d
     points, gray_k = points.view(B, 3, -1), gray_k.view(B, 1, -1)
     block = 0 if max_points is None else round(math.sqrt(usable.shape[-1] / max_points))
     if block >= 2:
-        # DSO's choice: the strongest gradient of each block, so the points spread over the image
-        # (the strongest of the whole image would crowd on a few edges and bias the pose).
         h, w = gray_k1.shape[-2:]
-        score = (grad_k * usable).view(B, 1, h, w)
-        _, keep = F.max_pool2d(score, block, block, ceil_mode=True, return_indices=True)
-        keep = keep.view(B, 1, -1)  # (B, 1, M) flat pixel indices, in image order
+        keep = block_maxima((grad_k * usable).view(B, 1, h, w), block).unsqueeze(1)  # (B, 1, M)
         points = points.gather(2, keep.expand(B, 3, -1))
         gray_k, usable = gray_k.gather(2, keep), usable.gather(2, keep)
     return points, gray_k, source, usable, K

@@ -37,6 +37,7 @@ from undeepvo.inference.refine import (
     _image_gradients,
     _increment,
     _point_gradient,
+    block_maxima,
     huber_rho,
     huber_weight,
     refine_pose,
@@ -153,16 +154,12 @@ def select_points(stack: torch.Tensor, K: torch.Tensor, count: int, min_gradient
         raise ValueError(f"stack must be (B, 4, h, w) and K (3, 3), got {tuple(stack.shape)}, {tuple(K.shape)}")
     B, _, h, w = stack.shape
     block = max(1, round(math.sqrt(h * w / count)))
-    rows, cols = h // block, w // block
     gradient = (stack[:, 1] ** 2 + stack[:, 2] ** 2).sqrt()  # (B, h, w)
     gradient[:, [0, -1]] = 0.0  # the border's replicated differences are not gradients
     gradient[:, :, [0, -1]] = 0.0
-    blocks = gradient[:, : rows * block, : cols * block].reshape(B, rows, block, cols, block)
-    best = blocks.permute(0, 1, 3, 2, 4).reshape(B, rows * cols, block * block).argmax(-1)  # (B, M)
-    cell = torch.arange(rows * cols, device=stack.device)
-    v = (cell // cols) * block + best // block
-    u = (cell % cols) * block + best % block
-    flat = (v * w + u).unsqueeze(1)  # (B, 1, M)
+    index = block_maxima(gradient.unsqueeze(1), block, partial=False)  # (B, M): whole blocks only
+    v, u = index // w, index % w
+    flat = index.unsqueeze(1)  # (B, 1, M)
     values = stack.flatten(2).gather(2, flat.expand(B, 4, -1))  # (B, 4, M)
     gray, z = values[:, 0], 1.0 / values[:, 3]
     grad = gradient.flatten(1).gather(1, flat[:, 0])
